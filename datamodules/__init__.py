@@ -1,0 +1,1 @@
+"""LightningDataModules for gf tasks; configs select them by ``class_path``."""

@@ -1,0 +1,140 @@
+"""The ``gf`` command.
+
+* ``gf fit|validate|test|predict -c CONFIG [--key value ...]``: LightningCLI. Configs are parsed in
+  jsonargparse's ``omegaconf+`` mode: ``${...}`` interpolations (relative keys such as
+  ``${.....data.init_args.num_components}``) are resolved *after* command-line overrides, so an
+  override of the referenced key reaches every place that uses it. The model and data are given by
+  ``class_path`` (any :class:`gf.module.GuidedFlowModule` subclass, any ``LightningDataModule``).
+  A misspelled key is an error that names it. The resolved config is saved to the run's log
+  directory, never over the config file.
+* ``gf sample --ckpt CKPT``: samples for several guidance weights -> a ``.pt``/``.npz`` file and a PNG.
+* ``gf evaluate --task NAME ...``: runs a task plugin (:mod:`gf.tasks`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from lightning.pytorch import LightningDataModule
+from lightning.pytorch.cli import LightningCLI
+
+from gf.module import GuidedFlowModule
+
+__all__ = ["GFCLI", "main", "sample_main", "evaluate_main", "float_list", "int_list"]
+
+
+class GFCLI(LightningCLI):
+    """LightningCLI with subclass mode for model and data and omegaconf interpolation."""
+
+    def __init__(self, args: Sequence[str] | None = None, **kwargs) -> None:
+        parser_kwargs = kwargs.pop("parser_kwargs", {})
+        parser_kwargs.setdefault("parser_mode", "omegaconf+")
+        super().__init__(
+            GuidedFlowModule,
+            LightningDataModule,
+            subclass_mode_model=True,
+            subclass_mode_data=True,
+            auto_configure_optimizers=False,  # the module takes its optimizer factory as an argument
+            parser_kwargs=parser_kwargs,
+            save_config_kwargs={"overwrite": True},
+            args=args,
+            **kwargs,
+        )
+
+
+def float_list(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def int_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def sample_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gf sample", description="Sample a checkpoint at several guidance weights.")
+    p.add_argument("--ckpt", required=True, help="checkpoint written by gf fit")
+    p.add_argument("--guidance", type=float_list, default=[1.0, 2.0, 3.0, 4.0],
+                   help="comma-separated guidance weights w (w=1: unguided; default 1,2,3,4)")
+    p.add_argument("--steps", type=int, default=None, help="solver steps (default: the module's sample_steps)")
+    p.add_argument("--solver", default=None, help="euler|midpoint|heun|rk4|dopri5|... (diffusion: also ddpm|ddim)")
+    p.add_argument("--num-samples", type=int, default=1000, help="samples per condition value (default 1000)")
+    p.add_argument("--cond", type=int_list, default=None,
+                   help="class labels to sample (default: every class of a class-conditional net)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise-std", type=float, default=1.0, help="std of the starting noise (low temperature < 1)")
+    p.add_argument("--batch-size", type=int, default=1024)
+    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    p.add_argument("--out", default=None, help="samples file, .pt or .npz (default: next to the checkpoint)")
+    p.add_argument("--png", default=None, help="figure path (default: the samples file with .png)")
+    return p
+
+
+def sample_main(argv: Sequence[str]) -> dict:
+    import torch
+
+    from gf.plotting import plot_samples
+    from gf.sampling import class_conditions, load_module, sample_sweep, save_samples
+
+    args = sample_parser().parse_args(argv)
+    module = load_module(args.ckpt, device=args.device)
+    labels = args.cond
+    if labels is None:
+        n_cls = class_conditions(module)
+        labels = list(range(n_cls)) if n_cls is not None else None
+    cond = torch.tensor(labels).repeat_interleave(args.num_samples) if labels is not None else None
+    result = sample_sweep(
+        module, args.guidance, cond, num_samples=args.num_samples, steps=args.steps, solver=args.solver,
+        seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size,
+    )
+    result.meta["checkpoint"] = str(args.ckpt)
+    out = Path(args.out) if args.out else Path(args.ckpt).with_name(Path(args.ckpt).stem + "_samples.pt")
+    save_samples(result, out)
+    png = Path(args.png) if args.png else out.with_suffix(".png")
+    title = f"{type(module).__name__}, {result.meta['solver']} {result.meta['steps']} steps"
+    plot_samples(result.samples, result.guidance, result.cond, png, nfe=result.nfe, title=title)
+    summary = {"samples": str(out), "png": str(png), "guidance": result.guidance, "nfe": result.nfe, **result.meta}
+    print(json.dumps(summary))
+    return summary
+
+
+def evaluate_main(argv: Sequence[str]):
+    from gf.tasks import get_task, known_tasks
+
+    pre = argparse.ArgumentParser(prog="gf evaluate", add_help=False)
+    pre.add_argument("--task", default=None)
+    known, rest = pre.parse_known_args(argv)
+    if known.task is None:
+        names = ", ".join(known_tasks()) or "(none installed)"
+        sys.exit(f"gf evaluate: --task is required; known tasks: {names}")
+    try:
+        task_cls = get_task(known.task)
+    except KeyError as e:
+        sys.exit(f"gf evaluate: {e.args[0]}")
+    parser = argparse.ArgumentParser(prog=f"gf evaluate --task {known.task}", description=task_cls.description)
+    task_cls.add_arguments(parser)
+    args = parser.parse_args(rest)
+    return task_cls().run(args)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] == "sample":
+        sample_main(args[1:])
+    elif args and args[0] == "evaluate":
+        evaluate_main(args[1:])
+    else:
+        GFCLI(args=None if argv is None else args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,135 @@
+"""The paper's diffusion baseline: DDPM with classifier-free guidance, behind the ``GuidedFlowModule`` interface.
+
+Training is noise prediction (the paper's image appendix)::
+
+    loss = mean || eps_theta(t, x_t, (1 - b) y + b null) - x0 ||^2,   x_t = alpha_t x1 + sigma_t x0,
+
+with ``t ~ U[0, 1]`` and, by default, the VP scheduler (:class:`gf.paths.VPScheduler`) in flow time
+(``t = 0`` noise, ``t = 1`` data). Guidance combines noise predictions with the same convention
+as the flows, ``eps~ = (1 - w) eps(x) + w eps(x | y)`` (``w = 1``: unguided).
+
+Samplers (``solver=``), on a grid ``0 = t_0 < ... < t_K = 1`` of ``K = steps`` steps, one NFE each:
+
+* ``"ddpm"``: ancestral sampling with the Gaussian posterior ``q(x_s | x_t, x1_hat)`` (Ho et al. 2020,
+  in the continuous-time form of Kingma et al. 2021). ``temperature`` scales the injected noise
+  (Decision Diffuser's low-temperature sampling; ``1.0`` is plain DDPM).
+* ``"ddim"``: deterministic DDIM (Song et al. 2021), ``x_s = alpha_s x1_hat + sigma_s eps_hat``.
+* any :data:`gf.solvers.METHODS` name: the probability-flow ODE, i.e. the eps prediction turned into a
+  velocity with Lemma 1 (:meth:`gf.paths.AffineGaussianPath.epsilon_to_velocity`) and integrated like a flow.
+
+Here ``x1_hat = (x_t - sigma_t eps_hat) / alpha_t``, optionally clipped to ``[-clip_x1, clip_x1]``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from torch import Tensor, nn
+
+from gf.guidance import guided_velocity
+from gf.module import GuidedFlowModule
+from gf.paths import Scheduler, VPScheduler
+from gf.solvers import METHODS, Known, ODESolution
+
+__all__ = ["DiffusionModule", "DIFFUSION_SAMPLERS"]
+
+DIFFUSION_SAMPLERS = ("ddpm", "ddim")
+
+
+class DiffusionModule(GuidedFlowModule):
+    """Guided DDPM/DDIM: the network predicts the noise ``x0`` instead of the velocity.
+
+    Args (beyond :class:`GuidedFlowModule`'s):
+        temperature: noise scale of ancestral ``ddpm`` steps (Decision Diffuser's low temperature; 1.0 = DDPM).
+        clip_x1: clip the predicted data ``x1_hat`` to ``[-clip_x1, clip_x1]`` in ``ddpm``/``ddim`` (``None``: off).
+        ode_t_max: the probability-flow ODE evaluates VP coefficients at ``min(t, ode_t_max)``, since
+            ``d_sigma_t`` diverges at ``t = 1``.
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        scheduler: Scheduler | None = None,
+        p_uncond: float = 0.2,
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        data_shape: Sequence[int] | None = None,
+        sample_guidance: float = 1.0,
+        sample_steps: int = 50,
+        sample_solver: str = "ddpm",
+        temperature: float = 1.0,
+        clip_x1: float | None = None,
+        ode_t_max: float = 1.0 - 1e-4,
+    ) -> None:
+        super().__init__(
+            net=net,
+            scheduler=scheduler if scheduler is not None else VPScheduler(),
+            p_uncond=p_uncond,
+            optimizer=optimizer,
+            lr_scheduler=lr_scheduler,
+            data_shape=data_shape,
+            sample_guidance=sample_guidance,
+            sample_steps=sample_steps,
+            sample_solver=sample_solver,
+        )
+        alpha0 = float(self.scheduler(torch.tensor(0.0)).alpha_t)
+        if not alpha0 > 0:
+            raise ValueError(
+                f"DiffusionModule needs a scheduler with alpha_0 > 0 (e.g. gf.paths.VPScheduler); "
+                f"{type(self.scheduler).__name__} has alpha_0 = {alpha0}, so x1 = (x - sigma eps) / alpha is "
+                "undefined at t = 0"
+            )
+        if sample_solver not in DIFFUSION_SAMPLERS + METHODS:
+            raise ValueError(f"unknown sample_solver {sample_solver!r}; choose one of {DIFFUSION_SAMPLERS + METHODS}")
+        self.temperature, self.clip_x1, self.ode_t_max = float(temperature), clip_x1, float(ode_t_max)
+
+    def regression_loss(self, pred: Tensor, ps) -> Tensor:
+        """Noise regression ``||eps_theta - x0||^2``."""
+        return torch.mean((pred - ps.x0) ** 2)
+
+    def guided_epsilon(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
+        """``(1 - w) eps(x) + w eps(x | y)`` in one batched forward."""
+        return guided_velocity(self.net, t, x, cond, guidance)
+
+    def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
+        """Probability-flow velocity of the guided noise prediction (Lemma 1, linear in ``eps``)."""
+        eps = self.guided_epsilon(t, x, cond, guidance)
+        return self.path.epsilon_to_velocity(eps, x, torch.clamp(torch.as_tensor(t), max=self.ode_t_max))
+
+    def _x1_hat(self, x: Tensor, eps: Tensor, t: Tensor) -> Tensor:
+        x1 = self.path.epsilon_to_x1(eps, x, t)
+        return x1.clamp(-self.clip_x1, self.clip_x1) if self.clip_x1 is not None else x1
+
+    def _integrate(self, x0, cond, guidance, steps, solver, known, atol, rtol, generator) -> ODESolution:
+        if solver not in DIFFUSION_SAMPLERS:
+            return super()._integrate(x0, cond, guidance, steps, solver, known, atol, rtol, generator)
+        if steps is None or int(steps) < 1:
+            raise ValueError(f"{solver} needs steps >= 1, got {steps}")
+        return self._discrete_sample(x0, cond, guidance, int(steps), solver, known, generator)
+
+    def _discrete_sample(
+        self, x: Tensor, cond, guidance, steps: int, solver: str, known: Known | None, generator
+    ) -> ODESolution:
+        grid = torch.linspace(0.0, 1.0, steps + 1, dtype=x.dtype, device=x.device)
+        if known is not None:
+            x = known.apply(x)
+        for i in range(steps):
+            t, s = grid[i], grid[i + 1]
+            ct, cs = self.scheduler(t), self.scheduler(s)
+            eps = self.guided_epsilon(t, x, cond, guidance)
+            x1 = self._x1_hat(x, eps, t)
+            if solver == "ddim":
+                eps = (x - ct.alpha_t * x1) / ct.sigma_t  # consistent with a clipped x1
+                x = cs.alpha_t * x1 + cs.sigma_t * eps
+            else:
+                a_ts = ct.alpha_t / cs.alpha_t
+                var_ts = ct.sigma_t**2 - a_ts**2 * cs.sigma_t**2
+                mean = (a_ts * cs.sigma_t**2 / ct.sigma_t**2) * x + (cs.alpha_t * var_ts / ct.sigma_t**2) * x1
+                std = torch.sqrt(torch.clamp(var_ts * cs.sigma_t**2 / ct.sigma_t**2, min=0.0))
+                x = mean + self.temperature * std * torch.randn(x.shape, dtype=x.dtype, device=x.device, generator=generator)
+            if known is not None:
+                x = known.apply(x)
+        return ODESolution(x=x, nfe=steps)
+

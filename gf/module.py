@@ -1,0 +1,314 @@
+"""``GuidedFlowModule``: a LightningModule that trains and samples a guided flow.
+
+Training (``algo:training``, the CFM loss ``e:cfm_loss``)::
+
+    t ~ U[0, 1],  x0 ~ N(0, I),  b ~ Bernoulli(p_uncond) per sample,
+    x_t = alpha_t x1 + sigma_t x0,   dx_t = d_alpha_t x1 + d_sigma_t x0,
+    loss = mean || u_theta(t, x_t, (1 - b) y + b null) - dx_t ||^2
+
+(the squared norm is averaged over coordinates, which only rescales the paper's sum).
+
+Sampling (``algo:sampling_general``, ``algo:sampling_rl``) integrates the guided field
+``(1 - w) u(x) + w u(x | y)`` (``w = 1``: unguided) from ``x0 ~ N(0, noise_std^2 I)`` at
+``t = 0`` to ``t = 1`` with :func:`gf.solvers.odeint`; ``known`` holds coordinates fixed.
+
+EMA: add Lightning's ``EMAWeightAveraging`` callback (see ``configs/``). It swaps the
+averaged weights in for validation, copies them in when training ends, and writes
+them to the checkpoint's ``state_dict`` (raw weights under ``current_model_state``),
+so ``GuidedFlowModule.load_from_checkpoint(path)`` yields the EMA weights and
+``--ckpt_path`` resumes both.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+import warnings
+from typing import Any, Sequence
+
+import torch
+from lightning.pytorch import LightningModule
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from torch import Tensor, nn
+
+from gf.guidance import batch_size_of, guided_velocity, sample_null_mask
+from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
+from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, odeint
+
+__all__ = ["GuidedFlowModule", "unpack_batch"]
+
+_INSTANTIATOR = "lightning.pytorch.cli.instantiate_module"
+
+
+def unpack_batch(batch: Any) -> tuple[Tensor, Any]:
+    """``(x1, cond)`` from a batch given as ``(x, cond)``, ``(x,)``, a tensor, or a dict with keys ``x`` and ``cond``."""
+    if isinstance(batch, Tensor):
+        return batch, None
+    if isinstance(batch, dict):
+        if "x" not in batch:
+            raise KeyError(f"a dict batch needs the key 'x' (and optionally 'cond'); got keys {sorted(batch)}")
+        return batch["x"], batch.get("cond")
+    if isinstance(batch, (list, tuple)) and 1 <= len(batch) <= 2:
+        return batch[0], (batch[1] if len(batch) == 2 else None)
+    raise TypeError(f"cannot read a batch of type {type(batch).__name__}; expected (x, cond), x, or {{'x', 'cond'}}")
+
+
+def _class_spec(obj: Any) -> dict[str, Any] | None:
+    """``{"class_path", "init_args"}`` for an object whose constructor arguments can be recovered, else ``None``."""
+    cls = type(obj)
+    path = f"{cls.__module__}.{cls.__qualname__}"
+    if hasattr(obj, "_gf_init_args"):
+        args = {}
+        for k, v in obj._gf_init_args.items():
+            spec = _class_spec(v) if not isinstance(v, (int, float, str, bool, type(None), list, tuple, dict)) else v
+            if spec is None:
+                return None
+            args[k] = spec
+        return {"class_path": path, "init_args": args}
+    if cls.__init__ is object.__init__:
+        return {"class_path": path, "init_args": {}}
+    try:
+        params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    except (TypeError, ValueError):
+        return None
+    args = {}
+    for p in params:
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) or not hasattr(obj, p.name):
+            return None
+        v = getattr(obj, p.name)
+        if not isinstance(v, (int, float, str, bool, type(None))):
+            return None
+        args[p.name] = v
+    return {"class_path": path, "init_args": args}
+
+
+def _recorded_class(checkpoint_path: Any, cls: type) -> type:
+    """The module class named by a checkpoint's ``_class_path`` hyper-parameter (``cls`` when absent)."""
+    if not isinstance(checkpoint_path, (str, os.PathLike)):
+        return cls
+    ckpt = torch.load(checkpoint_path, map_location="cpu", mmap=True, weights_only=True)
+    path = (ckpt.get("hyper_parameters") or {}).get("_class_path")
+    if not path:
+        return cls
+    module_name, _, name = path.rpartition(".")
+    try:
+        target = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError) as e:
+        raise ImportError(f"{checkpoint_path}: cannot import the module class {path!r} it was saved with: {e}") from e
+    if not (isinstance(target, type) and issubclass(target, cls)):
+        raise TypeError(f"{checkpoint_path} holds a {path}, which is not a {cls.__name__}")
+    return target
+
+
+class GuidedFlowModule(LightningModule):
+    """A guided flow ``u_theta(t, x, y)`` trained with the CFM loss and per-sample condition dropout.
+
+    Args:
+        net: the network, called ``net(t, x, cond, null_mask=None)`` (see :mod:`gf.nets.base`).
+        scheduler: the Gaussian-path scheduler (default FM-OT, :class:`gf.paths.CondOTScheduler`).
+        p_uncond: probability, per sample, of training with the null condition (paper: 0.2 images, 0.25 RL).
+        optimizer: optimizer factory (default ``Adam(lr=1e-4)``, the paper's ImageNet setting).
+        lr_scheduler: optional LR-scheduler factory (the paper uses a constant rate).
+        data_shape: shape of one sample; inferred from the first training batch when not given.
+        sample_guidance, sample_steps, sample_solver: defaults for :meth:`sample` (and ``predict``).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        scheduler: Scheduler | None = None,
+        p_uncond: float = 0.2,
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        data_shape: Sequence[int] | None = None,
+        sample_guidance: float = 1.0,
+        sample_steps: int = 10,
+        sample_solver: str = "midpoint",
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= p_uncond <= 1.0:
+            raise ValueError(f"p_uncond must be in [0, 1], got {p_uncond}")
+        self._save_hparams()
+        self.net = net
+        self.scheduler = scheduler if scheduler is not None else CondOTScheduler()
+        self.path = AffineGaussianPath(self.scheduler)
+        self.p_uncond = float(p_uncond)
+        self.optimizer_factory = optimizer
+        self.lr_scheduler_factory = lr_scheduler
+        self.data_shape = tuple(data_shape) if data_shape is not None else None
+        self.sample_guidance, self.sample_steps, self.sample_solver = float(sample_guidance), sample_steps, sample_solver
+        self.last_nfe: int | None = None
+
+    # --- hyper-parameters: enough to rebuild the module from a checkpoint alone -------------------------------
+
+    def _save_hparams(self) -> None:
+        frame = inspect.currentframe().f_back  # GuidedFlowModule.__init__; Lightning walks up to subclasses
+        with warnings.catch_warnings():  # the net is recorded as class path + init args below, not pickled
+            warnings.filterwarnings("ignore", message=r".*is an instance of `nn.Module`")
+            self.save_hyperparameters(frame=frame)
+        if "_instantiator" in self._hparams:  # made by the CLI: class paths and init args are already recorded
+            return
+        # Made in Python: replace objects by {"class_path", "init_args"} so load_from_checkpoint can rebuild them.
+        unresolved = []
+        for key in ("net", "scheduler"):
+            value = self._hparams.get(key)
+            if value is None or isinstance(value, dict):
+                continue
+            spec = _class_spec(value)
+            if spec is None:
+                unresolved.append(key)
+            else:
+                self._hparams[key] = spec
+        for key in ("optimizer", "lr_scheduler"):  # factories: not needed to sample; pass them again to resume
+            if self._hparams.get(key) is not None and not isinstance(self._hparams[key], dict):
+                self._hparams[key] = None
+        if unresolved:
+            warnings.warn(
+                f"cannot record constructor arguments of {unresolved}; load_from_checkpoint will need them passed "
+                "explicitly (subclass gf.nets.VelocityNet to record them)",
+                stacklevel=3,
+            )
+        else:
+            self._hparams["_class_path"] = f"{type(self).__module__}.{type(self).__qualname__}"
+            self._hparams["_instantiator"] = _INSTANTIATOR
+        self._hparams_initial = type(self._hparams)(dict(self._hparams))
+
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path, map_location=None, hparams_file=None, strict=None,
+                             weights_only=None, **kwargs):
+        """Rebuild the module from ``checkpoint_path`` alone, as the class recorded in it (a subclass of ``cls``).
+
+        The state dict holds the EMA weights when training used ``EMAWeightAveraging``.
+        """
+        target = _recorded_class(checkpoint_path, cls)
+        return LightningModule.load_from_checkpoint.__func__(
+            target, checkpoint_path, map_location=map_location, hparams_file=hparams_file, strict=strict,
+            weights_only=weights_only, **kwargs,
+        )
+
+    # --- training ----------------------------------------------------------------------------------------------
+
+    def loss(self, x1: Tensor, cond: Any, generator: torch.Generator | None = None) -> Tensor:
+        """The CFM loss of ``e:cfm_loss`` on a batch (one ``t``, ``x0`` and dropout draw per sample)."""
+        b = x1.shape[0]
+        t = torch.rand(b, device=x1.device, dtype=x1.dtype, generator=generator)
+        x0 = torch.randn(x1.shape, device=x1.device, dtype=x1.dtype, generator=generator)
+        null_mask = sample_null_mask(b, self.p_uncond, device=x1.device, generator=generator)
+        ps = self.path.sample(x0=x0, x1=x1, t=t)
+        pred = self.net(t, ps.x_t, cond, null_mask=null_mask)
+        return self.regression_loss(pred, ps)
+
+    def regression_loss(self, pred: Tensor, ps) -> Tensor:
+        """Velocity regression ``||u_theta - dx_t||^2``."""
+        return torch.mean((pred - ps.dx_t) ** 2)
+
+    def _record_shape(self, x1: Tensor) -> None:
+        if self.data_shape is None:
+            self.data_shape = tuple(x1.shape[1:])
+
+    def training_step(self, batch: Any, batch_idx: int) -> Tensor:
+        x1, cond = unpack_batch(batch)
+        self._record_shape(x1)
+        loss = self.loss(x1, cond)
+        self.log("train/loss", loss, prog_bar=True, batch_size=x1.shape[0])
+        return loss
+
+    def _eval_loss(self, batch: Any, batch_idx: int) -> Tensor:
+        x1, cond = unpack_batch(batch)
+        g = torch.Generator(device=x1.device).manual_seed(1234 + batch_idx)  # same draws every epoch
+        return self.loss(x1, cond, generator=g), x1.shape[0]
+
+    def validation_step(self, batch: Any, batch_idx: int) -> Tensor:
+        loss, b = self._eval_loss(batch, batch_idx)
+        self.log("val/loss", loss, prog_bar=True, batch_size=b, sync_dist=True)
+        return loss
+
+    def test_step(self, batch: Any, batch_idx: int) -> Tensor:
+        loss, b = self._eval_loss(batch, batch_idx)
+        self.log("test/loss", loss, batch_size=b, sync_dist=True)
+        return loss
+
+    def predict_step(self, batch: Any, batch_idx: int) -> Tensor:
+        """Samples for the conditions of a batch (its ``cond``) with the module's ``sample_*`` defaults."""
+        x1, cond = unpack_batch(batch)
+        return self.sample(cond=cond, num_samples=x1.shape[0] if cond is None else None)
+
+    def configure_optimizers(self):
+        if self.optimizer_factory is None:
+            opt = torch.optim.Adam(self.parameters(), lr=1e-4)
+        else:
+            opt = self.optimizer_factory(self.parameters())
+        if self.lr_scheduler_factory is None:
+            return opt
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": self.lr_scheduler_factory(opt), "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["gf_data_shape"] = list(self.data_shape) if self.data_shape is not None else None
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if self.data_shape is None and checkpoint.get("gf_data_shape") is not None:
+            self.data_shape = tuple(checkpoint["gf_data_shape"])
+
+    # --- sampling ----------------------------------------------------------------------------------------------
+
+    def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
+        """The guided velocity ``(1 - w) u(x) + w u(x | y)`` (one batched forward)."""
+        return guided_velocity(self.net, t, x, cond, guidance)
+
+    def _noise(self, cond: Any, num_samples: int | None, shape: Sequence[int] | None, noise_std: float,
+               generator: torch.Generator | None) -> Tensor:
+        n = batch_size_of(cond) if cond is not None else num_samples
+        if n is None:
+            raise ValueError("sample() needs cond (a batch of conditions) or num_samples for unconditional sampling")
+        if cond is not None and num_samples is not None and num_samples != n:
+            raise ValueError(f"num_samples={num_samples} does not match the {n} conditions given")
+        shape = tuple(shape) if shape is not None else self.data_shape
+        if shape is None:
+            raise ValueError("unknown sample shape: pass shape=, set data_shape, or load a trained checkpoint")
+        p = next(self.parameters())
+        return noise_std * torch.randn((n, *shape), device=p.device, dtype=p.dtype, generator=generator)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: Any = None,
+        guidance: float | Tensor | None = None,
+        steps: int | None = None,
+        solver: str | None = None,
+        noise_std: float = 1.0,
+        known: Known | None = None,
+        num_samples: int | None = None,
+        shape: Sequence[int] | None = None,
+        generator: torch.Generator | None = None,
+        x0: Tensor | None = None,
+        atol: float = 1e-5,
+        rtol: float = 1e-5,
+        return_solution: bool = False,
+    ) -> Tensor | ODESolution:
+        """Sample ``x1`` by integrating the guided field from ``x0 ~ N(0, noise_std^2 I)`` (``w = 1``: unguided).
+
+        ``cond`` is a batch of conditions (one sample each) or ``None`` (unconditional, give ``num_samples``).
+        ``solver`` is any :data:`gf.solvers.METHODS`; adaptive ones ignore ``steps``. The NFE used is stored in
+        ``self.last_nfe``; ``return_solution=True`` returns the whole :class:`gf.solvers.ODESolution`.
+        """
+        guidance = self.sample_guidance if guidance is None else guidance
+        solver = self.sample_solver if solver is None else solver
+        steps = self.sample_steps if steps is None else steps
+        if x0 is None:
+            x0 = self._noise(cond, num_samples, shape, noise_std, generator)
+        sol = self._integrate(x0, cond, guidance, steps, solver, known, atol, rtol, generator)
+        self.last_nfe = sol.nfe
+        return sol if return_solution else sol.x
+
+    def _integrate(self, x0, cond, guidance, steps, solver, known, atol, rtol, generator) -> ODESolution:
+        """Solve the sampling ODE (``generator`` is for stochastic samplers in subclasses)."""
+        return odeint(
+            lambda t, x: self.velocity(t, x, cond, guidance),
+            x0,
+            method=solver,
+            steps=None if solver in ADAPTIVE_METHODS else steps,
+            known=known,
+            atol=atol,
+            rtol=rtol,
+        )

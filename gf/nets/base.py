@@ -1,0 +1,59 @@
+"""The contract every ``gf`` network follows.
+
+``net(t, x, cond=None, null_mask=None) -> Tensor`` with the shape of ``x``:
+
+* ``t``: time in [0, 1], a scalar or a ``(B,)`` tensor (:meth:`VelocityNet.batch_time` broadcasts it);
+* ``cond``: the condition (class labels, a vector, a dict of tensors...), ``None`` for the null condition;
+* ``null_mask``: optional bool ``(B,)``; ``True`` replaces that sample's condition by the learned null token.
+
+The output is a velocity for :class:`gf.module.GuidedFlowModule` and a noise prediction for
+:class:`gf.diffusion.DiffusionModule`; the network does not need to know which.
+"""
+
+from __future__ import annotations
+
+import inspect
+from abc import abstractmethod
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+class VelocityNet(nn.Module):
+    """Base class for ``gf`` networks; records its constructor arguments in ``init_args``.
+
+    The recorded ``class_path`` / ``init_args`` let a checkpoint rebuild the network with no config at hand.
+    """
+
+    def __new__(cls, *args: Any, **kwargs: Any):
+        obj = super().__new__(cls)
+        bound = inspect.signature(cls.__init__).bind(obj, *args, **kwargs)
+        bound.apply_defaults()
+        params = inspect.signature(cls.__init__).parameters
+        init_args: dict[str, Any] = {}
+        for name, value in list(bound.arguments.items())[1:]:
+            if params[name].kind is inspect.Parameter.VAR_KEYWORD:
+                init_args.update(value)
+            elif params[name].kind is not inspect.Parameter.VAR_POSITIONAL:
+                init_args[name] = value
+        object.__setattr__(obj, "_gf_init_args", init_args)
+        return obj
+
+    @property
+    def init_args(self) -> dict[str, Any]:
+        return dict(self._gf_init_args)
+
+    @property
+    def class_path(self) -> str:
+        return f"{type(self).__module__}.{type(self).__qualname__}"
+
+    @staticmethod
+    def batch_time(t: Tensor | float, x: Tensor) -> Tensor:
+        """``t`` as a ``(B,)`` tensor on ``x``'s device and dtype."""
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
+        return t.expand(x.shape[0]) if t.ndim == 0 else t
+
+    @abstractmethod
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+        ...

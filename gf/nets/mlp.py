@@ -1,0 +1,49 @@
+"""A small residual MLP velocity field for low-dimensional data (the toy 2-D example)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import Tensor, nn
+
+from gf.nets.base import VelocityNet
+from gf.nets.embeddings import ClassEmbedding, SinusoidalTimeEmbedding
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.lin1, self.lin2 = nn.Linear(width, width), nn.Linear(width, width)
+        self.emb = nn.Linear(width, width)
+        self.act = nn.SiLU()
+
+    def forward(self, h: Tensor, emb: Tensor) -> Tensor:
+        z = self.act(self.lin1(self.norm(h)) + self.emb(emb))
+        return h + self.lin2(z)
+
+
+class MLPVelocityNet(VelocityNet):
+    """``u(t, x, y)`` for flat data ``x`` of shape ``(B, dim)`` with class labels ``y`` in ``0..num_classes-1``.
+
+    Time (sinusoidal + MLP) and class (learned table with a null row) embeddings are summed and added in
+    every residual block.
+    """
+
+    def __init__(self, dim: int = 2, num_classes: int = 3, width: int = 128, depth: int = 3) -> None:
+        super().__init__()
+        self.dim = dim
+        self.time = nn.Sequential(SinusoidalTimeEmbedding(width), nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.cls = ClassEmbedding(num_classes, width)
+        self.inp = nn.Linear(dim, width)
+        self.blocks = nn.ModuleList([_ResBlock(width) for _ in range(depth)])
+        self.out = nn.Sequential(nn.LayerNorm(width), nn.SiLU(), nn.Linear(width, dim))
+
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"MLPVelocityNet expects x of shape (B, {self.dim}), got {tuple(x.shape)}")
+        emb = self.time(self.batch_time(t, x)) + self.cls(cond, null_mask, batch=x.shape[0])
+        h = self.inp(x)
+        for block in self.blocks:
+            h = block(h, emb)
+        return self.out(h)

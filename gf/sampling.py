@@ -1,0 +1,116 @@
+"""Checkpoint loading and guidance sweeps shared by ``gf sample`` and task plugins."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gf.nets.embeddings import ClassEmbedding
+
+__all__ = ["load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep", "save_samples"]
+
+
+def default_device() -> torch.device:
+    """The first CUDA device when one is visible, else the CPU (never a hard-coded ``cuda:0``)."""
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def load_module(ckpt: str | Path, device: torch.device | str | None = None):
+    """Load a :class:`gf.module.GuidedFlowModule` (or subclass) from ``ckpt`` alone; yields the EMA weights."""
+    import gf.diffusion  # noqa: F401  (registers the subclass so the checkpoint's class path resolves)
+    from gf.module import GuidedFlowModule
+
+    ckpt = Path(ckpt)
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+    device = torch.device(device) if device is not None else default_device()
+    module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device)
+    return module.to(device).eval()
+
+
+def class_conditions(module) -> int | None:
+    """The number of classes of the module's network (from its :class:`ClassEmbedding`), if it has one."""
+    for m in module.net.modules():
+        if isinstance(m, ClassEmbedding):
+            return m.num_classes
+    return None
+
+
+@dataclass
+class SweepResult:
+    """Samples ``(W, N, *shape)`` for each guidance weight, the conditions ``(N,)`` and the NFE per weight."""
+
+    samples: Tensor
+    guidance: list[float]
+    cond: Tensor | None
+    nfe: list[int]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def sample_sweep(
+    module,
+    guidance: Sequence[float],
+    cond: Tensor | None,
+    num_samples: int | None = None,
+    steps: int | None = None,
+    solver: str | None = None,
+    seed: int = 0,
+    noise_std: float = 1.0,
+    batch_size: int = 1024,
+) -> SweepResult:
+    """Sample the same noise under each guidance weight (so panels differ only by ``w``), in batches."""
+    n = cond.shape[0] if cond is not None else num_samples
+    if n is None:
+        raise ValueError("sample_sweep needs cond or num_samples")
+    device = next(module.parameters()).device
+    shape = module.data_shape
+    if shape is None:
+        raise ValueError("the module does not know its data shape (train it, or set data_shape)")
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    x0 = noise_std * torch.randn((n, *shape), generator=g)
+    out, nfes = [], []
+    for w in guidance:
+        chunks, nfe = [], 0
+        gen = torch.Generator(device=device).manual_seed(seed + 1)  # for stochastic samplers (DDPM)
+        for i in range(0, n, batch_size):
+            c = cond[i : i + batch_size].to(device) if cond is not None else None
+            sol = module.sample(
+                cond=c, guidance=float(w), steps=steps, solver=solver, x0=x0[i : i + batch_size].to(device),
+                generator=gen, return_solution=True,
+            )
+            chunks.append(sol.x.cpu())
+            nfe = sol.nfe
+        out.append(torch.cat(chunks))
+        nfes.append(nfe)
+    meta = {
+        "steps": steps if steps is not None else module.sample_steps,
+        "solver": solver if solver is not None else module.sample_solver,
+        "seed": seed,
+        "noise_std": noise_std,
+    }
+    return SweepResult(samples=torch.stack(out), guidance=[float(w) for w in guidance], cond=cond, nfe=nfes, meta=meta)
+
+
+def save_samples(result: SweepResult, path: str | Path) -> Path:
+    """Write a sweep to ``.pt`` (torch) or ``.npz`` (numpy), with guidance, conditions, NFE and metadata."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "samples": result.samples,
+        "guidance": torch.tensor(result.guidance),
+        "nfe": torch.tensor(result.nfe),
+        "cond": result.cond if result.cond is not None else torch.empty(0),
+    }
+    if path.suffix == ".pt":
+        torch.save({**payload, "meta": result.meta}, path)
+    elif path.suffix == ".npz":
+        np.savez(path, **{k: v.numpy() for k, v in payload.items()}, meta=json.dumps(result.meta))
+    else:
+        raise ValueError(f"samples file must end in .pt or .npz, got {path}")
+    return path

@@ -1,0 +1,228 @@
+"""ODE solvers for sampling: integrate ``dx/dt = u(t, x)`` from ``t = 0`` (noise) to ``t = 1`` (data).
+
+``odeint(velocity_fn, x0, method=...)`` supports
+
+* fixed-step explicit Runge-Kutta methods on a uniform grid of ``steps`` steps (or a
+  given ``t_grid``): ``euler`` (1 stage), ``midpoint`` (2), ``heun`` (2), ``rk4`` (4);
+* adaptive methods through ``torchdiffeq`` (``dopri5``, ``dopri8``, ``bosh3``,
+  ``fehlberg2``, ``adaptive_heun``) with tolerances ``atol``/``rtol``.
+
+**NFE rule.** NFE is the number of evaluations of the (guided) velocity field
+``velocity_fn``. A fixed-step solver uses exactly ``steps x stages`` (so euler with
+10 steps is 10 NFE, midpoint with 10 steps is 20 NFE); an adaptive solver reports
+the evaluations it actually made, its step-size selection included. A guided field
+evaluated as one batched conditional + null forward (:func:`gf.guidance.guided_velocity`)
+counts as **one** evaluation. Anchors differ (some count network forwards, which
+doubles NFE under guidance, some count steps); compare numbers under this rule.
+
+**Known coordinates** (``algo:sampling_rl``). ``known=Known(mask, values)`` holds the
+coordinates where ``mask`` is true at ``values``: the state is reset to the known
+values before every velocity evaluation and the velocity is zeroed there, so those
+coordinates equal their values at every step and at the end.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "Known",
+    "ODESolution",
+    "FixedStepSolver",
+    "Euler",
+    "Midpoint",
+    "Heun",
+    "RK4",
+    "FIXED_STEP_SOLVERS",
+    "ADAPTIVE_METHODS",
+    "METHODS",
+    "nfe_of",
+    "odeint",
+]
+
+VelocityFn = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass
+class Known:
+    """Coordinates held fixed during integration: where ``mask`` is true, ``x`` stays ``values``.
+
+    ``mask`` (bool) and ``values`` must broadcast to the state's shape.
+    """
+
+    mask: Tensor
+    values: Tensor
+
+    def apply(self, x: Tensor) -> Tensor:
+        """Reset the known coordinates of ``x`` to their values."""
+        return torch.where(self.mask, self.values.to(x.dtype), x)
+
+    def zero(self, u: Tensor) -> Tensor:
+        """Zero the velocity of the known coordinates."""
+        return torch.where(self.mask, torch.zeros((), dtype=u.dtype, device=u.device), u)
+
+
+@dataclass
+class ODESolution:
+    """Result of :func:`odeint`: the final state ``x``, the exact ``nfe`` used, and optionally the trajectory.
+
+    ``trajectory`` (when requested) has shape ``(len(t), *x.shape)`` with the states at the times ``t``.
+    Unpacks as ``x1, nfe = odeint(...)``.
+    """
+
+    x: Tensor
+    nfe: int
+    t: Tensor | None = None
+    trajectory: Tensor | None = None
+
+    def __iter__(self):
+        return iter((self.x, self.nfe))
+
+
+class FixedStepSolver(ABC):
+    """An explicit one-step method ``x_{t+h} = step(f, t, x, h)`` with a fixed number of ``stages`` per step."""
+
+    name: str
+    stages: int
+    order: int
+
+    @abstractmethod
+    def step(self, f: VelocityFn, t: Tensor, x: Tensor, h: Tensor) -> Tensor:
+        ...
+
+
+class Euler(FixedStepSolver):
+    """``x + h f(t, x)``; order 1, 1 stage."""
+
+    name, stages, order = "euler", 1, 1
+
+    def step(self, f, t, x, h):
+        return x + h * f(t, x)
+
+
+class Midpoint(FixedStepSolver):
+    """``x + h f(t + h/2, x + h/2 f(t, x))``; order 2, 2 stages."""
+
+    name, stages, order = "midpoint", 2, 2
+
+    def step(self, f, t, x, h):
+        k1 = f(t, x)
+        return x + h * f(t + h / 2, x + (h / 2) * k1)
+
+
+class Heun(FixedStepSolver):
+    """Heun's (explicit trapezoidal) method ``x + h/2 (k1 + k2)``, ``k2 = f(t + h, x + h k1)``; order 2, 2 stages."""
+
+    name, stages, order = "heun", 2, 2
+
+    def step(self, f, t, x, h):
+        k1 = f(t, x)
+        k2 = f(t + h, x + h * k1)
+        return x + (h / 2) * (k1 + k2)
+
+
+class RK4(FixedStepSolver):
+    """The classical fourth-order Runge-Kutta method; order 4, 4 stages."""
+
+    name, stages, order = "rk4", 4, 4
+
+    def step(self, f, t, x, h):
+        k1 = f(t, x)
+        k2 = f(t + h / 2, x + (h / 2) * k1)
+        k3 = f(t + h / 2, x + (h / 2) * k2)
+        k4 = f(t + h, x + h * k3)
+        return x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+FIXED_STEP_SOLVERS: dict[str, FixedStepSolver] = {s.name: s for s in (Euler(), Midpoint(), Heun(), RK4())}
+ADAPTIVE_METHODS: tuple[str, ...] = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
+METHODS: tuple[str, ...] = tuple(FIXED_STEP_SOLVERS) + ADAPTIVE_METHODS
+
+
+def nfe_of(method: str, steps: int) -> int:
+    """The NFE a fixed-step ``method`` uses for ``steps`` steps: ``steps x stages``."""
+    if method not in FIXED_STEP_SOLVERS:
+        raise ValueError(f"nfe_of is defined for fixed-step methods {sorted(FIXED_STEP_SOLVERS)}, got {method!r}")
+    return steps * FIXED_STEP_SOLVERS[method].stages
+
+
+class _CountingField:
+    """Wraps ``velocity_fn``: counts calls and applies the known-coordinate constraint."""
+
+    def __init__(self, fn: VelocityFn, known: Known | None) -> None:
+        self.fn, self.known, self.nfe = fn, known, 0
+
+    def __call__(self, t: Tensor, x: Tensor) -> Tensor:
+        self.nfe += 1
+        if self.known is None:
+            return self.fn(t, x)
+        return self.known.zero(self.fn(t, self.known.apply(x)))
+
+
+def _time_grid(x0: Tensor, method: str, steps: int | None, t_grid: Tensor | Sequence[float] | None) -> Tensor:
+    if t_grid is not None:
+        if steps is not None:
+            raise ValueError("give either steps or t_grid to odeint, not both")
+        grid = torch.as_tensor(t_grid, dtype=x0.dtype, device=x0.device)
+        if grid.ndim != 1 or grid.numel() < 2:
+            raise ValueError(f"t_grid must be a 1-D sequence of at least 2 times, got shape {tuple(grid.shape)}")
+        d = grid[1:] - grid[:-1]
+        if not (bool((d > 0).all()) or bool((d < 0).all())):
+            raise ValueError("t_grid must be strictly monotone")
+        return grid
+    if method in ADAPTIVE_METHODS:
+        return torch.tensor([0.0, 1.0], dtype=x0.dtype, device=x0.device)
+    if steps is None or int(steps) < 1:
+        raise ValueError(f"fixed-step method {method!r} needs steps >= 1 (or a t_grid), got steps={steps}")
+    return torch.linspace(0.0, 1.0, int(steps) + 1, dtype=x0.dtype, device=x0.device)
+
+
+def odeint(
+    velocity_fn: VelocityFn,
+    x0: Tensor,
+    method: str = "euler",
+    steps: int | None = None,
+    t_grid: Tensor | Sequence[float] | None = None,
+    known: Known | None = None,
+    atol: float = 1e-5,
+    rtol: float = 1e-5,
+    return_trajectory: bool = False,
+) -> ODESolution:
+    """Integrate ``dx/dt = velocity_fn(t, x)`` from ``x0`` over ``t_grid`` (default: ``steps`` uniform steps on [0, 1]).
+
+    ``velocity_fn(t, x)`` receives ``t`` as a 0-dim tensor. For adaptive methods ``t_grid`` gives the output
+    times (default ``[0, 1]``) and ``steps`` must be ``None``. Returns an :class:`ODESolution` with the exact NFE.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown ODE method {method!r}; choose one of {', '.join(METHODS)}")
+    if method in ADAPTIVE_METHODS and steps is not None:
+        raise ValueError(f"adaptive method {method!r} chooses its own steps; pass steps=None (use atol/rtol)")
+    grid = _time_grid(x0, method, steps, t_grid)
+    field = _CountingField(velocity_fn, known)
+    x = known.apply(x0) if known is not None else x0
+
+    if method in FIXED_STEP_SOLVERS:
+        solver = FIXED_STEP_SOLVERS[method]
+        states = [x] if return_trajectory else None
+        for i in range(grid.numel() - 1):
+            t, h = grid[i], grid[i + 1] - grid[i]
+            x = solver.step(field, t, x, h)
+            if known is not None:
+                x = known.apply(x)
+            if states is not None:
+                states.append(x)
+        traj = torch.stack(states) if states is not None else None
+    else:
+        import torchdiffeq
+
+        traj = torchdiffeq.odeint(field, x, grid, method=method, atol=atol, rtol=rtol)
+        if known is not None:
+            traj = known.apply(traj)
+        x = traj[-1]
+        traj = traj if return_trajectory else None
+    return ODESolution(x=x, nfe=field.nfe, t=grid if return_trajectory else None, trajectory=traj)

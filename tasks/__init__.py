@@ -1,0 +1,1 @@
+"""Task plugins for ``gf evaluate --task NAME``, registered through the ``gf.tasks`` entry points."""
