@@ -62,7 +62,7 @@ def int_list(text: str) -> list[int]:
 
 def sample_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gf sample", description="Sample a checkpoint at several guidance weights.")
-    p.add_argument("--ckpt", required=True, help="checkpoint written by gf fit")
+    p.add_argument("--ckpt", required=True, help="checkpoint written by gf fit, or its directory (newest last*.ckpt)")
     p.add_argument("--guidance", type=float_list, default=[1.0, 2.0, 3.0, 4.0],
                    help="comma-separated guidance weights w (w=1: unguided; default 1,2,3,4)")
     p.add_argument("--steps", type=int, default=None, help="solver steps (default: the module's sample_steps)")
@@ -83,10 +83,11 @@ def sample_main(argv: Sequence[str]) -> dict:
     import torch
 
     from gf.plotting import plot_samples
-    from gf.sampling import class_conditions, load_module, sample_sweep, save_samples
+    from gf.sampling import class_conditions, load_module, resolve_checkpoint, sample_sweep, save_samples
 
     args = sample_parser().parse_args(argv)
-    module = load_module(args.ckpt, device=args.device)
+    ckpt = resolve_checkpoint(args.ckpt)
+    module = load_module(ckpt, device=args.device)
     labels = args.cond
     if labels is None:
         n_cls = class_conditions(module)
@@ -96,8 +97,8 @@ def sample_main(argv: Sequence[str]) -> dict:
         module, args.guidance, cond, num_samples=args.num_samples, steps=args.steps, solver=args.solver,
         seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size,
     )
-    result.meta["checkpoint"] = str(args.ckpt)
-    out = Path(args.out) if args.out else Path(args.ckpt).with_name(Path(args.ckpt).stem + "_samples.pt")
+    result.meta["checkpoint"] = str(ckpt)
+    out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + "_samples.pt")
     save_samples(result, out)
     png = Path(args.png) if args.png else out.with_suffix(".png")
     title = f"{type(module).__name__}, {result.meta['solver']} {result.meta['steps']} steps"
@@ -126,9 +127,23 @@ def evaluate_main(argv: Sequence[str]):
     return task_cls().run(args)
 
 
+USAGE = """usage: gf {fit,validate,test,predict,sample,evaluate} ...
+
+  gf fit -c CONFIG [--key value ...]      train (LightningCLI; also validate, test, predict)
+  gf sample --ckpt CKPT [--guidance ...]  samples at several guidance weights -> .pt/.npz + PNG
+  gf evaluate --task NAME [...]           run a task's evaluation (known: {tasks})
+
+  gf fit --help, gf sample --help, gf evaluate --task NAME --help for the options."""
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
-    if args and args[0] == "sample":
+    if not args or args[0] in ("-h", "--help"):
+        from gf.tasks import known_tasks
+
+        print(USAGE.format(tasks=", ".join(known_tasks()) or "none installed"))
+        sys.exit(0 if args else 2)
+    if args[0] == "sample":
         sample_main(args[1:])
     elif args and args[0] == "evaluate":
         evaluate_main(args[1:])

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from gf.nets.embeddings import ClassEmbedding
 
-__all__ = ["load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep", "save_samples"]
+__all__ = ["resolve_checkpoint", "load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep", "save_samples"]
 
 
 def default_device() -> torch.device:
@@ -21,14 +21,28 @@ def default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
+def resolve_checkpoint(path: str | Path) -> Path:
+    """``path`` itself for a file; for a directory its newest ``last*.ckpt`` (else newest ``*.ckpt``)."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if path.is_dir():
+        for pattern in ("last*.ckpt", "*.ckpt"):
+            found = sorted(path.glob(pattern), key=lambda p: p.stat().st_mtime)
+            if found:
+                return found[-1]
+        raise FileNotFoundError(f"no .ckpt file in directory {path}")
+    raise FileNotFoundError(f"checkpoint not found: {path}")
+
+
 def load_module(ckpt: str | Path, device: torch.device | str | None = None):
-    """Load a :class:`gf.module.GuidedFlowModule` (or subclass) from ``ckpt`` alone; yields the EMA weights."""
-    import gf.diffusion  # noqa: F401  (registers the subclass so the checkpoint's class path resolves)
+    """Load a :class:`gf.module.GuidedFlowModule` (or subclass) from ``ckpt`` alone; yields the EMA weights.
+
+    ``ckpt`` may be a directory: its newest ``last*.ckpt`` is used (see :func:`resolve_checkpoint`).
+    """
     from gf.module import GuidedFlowModule
 
-    ckpt = Path(ckpt)
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {ckpt}")
+    ckpt = resolve_checkpoint(ckpt)
     device = torch.device(device) if device is not None else default_device()
     module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device)
     return module.to(device).eval()

@@ -10,6 +10,7 @@ from gf.solvers import odeint
 from tests.gaussian import GaussianOracle, assert_matches_gaussian, reference_gaussian, start_noise
 
 N = 20000
+pytestmark = pytest.mark.filterwarnings("ignore:cannot record constructor arguments")
 
 
 @pytest.mark.parametrize("sched", [CondOTScheduler(), CosineScheduler(), VPScheduler()], ids=["ot", "cosine", "vp"])

@@ -20,7 +20,7 @@ import torch
 
 from datamodules.toy2d import GaussianMixture2D
 from gf.cli import float_list, int_list
-from gf.sampling import load_module, sample_sweep
+from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.tasks import Task
 
 
@@ -63,6 +63,7 @@ class Toy2DTask(Task):
         parser.add_argument("--out", default="results/toy2d_eval", help="output prefix (.csv, .json)")
 
     def run(self, args: argparse.Namespace) -> list[dict]:
+        args.ckpt = resolve_checkpoint(args.ckpt)
         if args.num_components is not None:
             mixture = GaussianMixture2D(args.num_components, args.radius or 1.0, args.std or 0.35)
         else:

@@ -1,0 +1,131 @@
+import pytest
+import torch
+from lightning.pytorch import Callback, Trainer
+from lightning.pytorch.callbacks import EMAWeightAveraging, ModelCheckpoint
+
+from datamodules.toy2d import Toy2DMixtureDataModule
+from gf.diffusion import DiffusionModule
+from gf.module import GuidedFlowModule, unpack_batch
+from gf.nets import MLPVelocityNet
+from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler
+from gf.solvers import Known
+
+
+def small_net():
+    return MLPVelocityNet(dim=2, num_classes=3, width=32, depth=2)
+
+
+class Probe(Callback):
+    """Records the module's and the EMA model's weights when training (re)starts."""
+
+    def on_train_start(self, trainer, pl_module):
+        ema = next(c for c in trainer.callbacks if isinstance(c, EMAWeightAveraging))
+        self.raw = {k: v.clone() for k, v in pl_module.state_dict().items()}
+        self.ema = {k[len("module."):]: v.clone() for k, v in ema._average_model.state_dict().items()
+                    if k.startswith("module.")}
+
+
+def fit(module, tmp_path, max_steps, ckpt_path=None, probe=None):
+    torch.manual_seed(0)
+    callbacks = [EMAWeightAveraging(decay=0.9), ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True)]
+    if probe is not None:
+        callbacks.append(probe)
+    trainer = Trainer(
+        max_steps=max_steps, default_root_dir=tmp_path, logger=False, enable_progress_bar=False,
+        enable_model_summary=False, accelerator="cpu", devices=1, callbacks=callbacks, limit_val_batches=2,
+        val_check_interval=10, check_val_every_n_epoch=None,
+    )
+    dm = Toy2DMixtureDataModule(num_train=640, num_val=128, batch_size=64)
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+    return trainer
+
+
+@pytest.mark.parametrize("cls", [GuidedFlowModule, DiffusionModule])
+def test_checkpoint_keeps_raw_and_ema_and_resumes_both(tmp_path, cls):
+    fit(cls(small_net(), optimizer=lambda p: torch.optim.Adam(p, lr=1e-2)), tmp_path, 20)
+    last = tmp_path / "ckpt" / "last.ckpt"
+    ckpt = torch.load(last, weights_only=True)
+    ema, raw = ckpt["state_dict"], ckpt["current_model_state"]
+    key = "net.inp.weight"
+    assert not torch.allclose(ema[key], raw[key])  # two different sets of weights are kept
+
+    loaded = GuidedFlowModule.load_from_checkpoint(last)  # no config at hand
+    assert type(loaded) is cls and loaded.data_shape == (2,)
+    for k, v in loaded.state_dict().items():
+        assert torch.equal(v, ema[k])  # loading yields the EMA weights
+
+    probe = Probe()
+    trainer = fit(cls(small_net(), optimizer=lambda p: torch.optim.Adam(p, lr=1e-2)), tmp_path, 40,
+                  ckpt_path=str(last), probe=probe)
+    assert trainer.global_step == 40
+    for k in raw:
+        assert torch.equal(probe.raw[k], raw[k]), k  # raw weights resumed
+        assert torch.equal(probe.ema[k], ema[k]), k  # EMA weights resumed
+
+
+def test_training_lowers_validation_loss(tmp_path):
+    module = GuidedFlowModule(small_net(), optimizer=lambda p: torch.optim.Adam(p, lr=3e-3))
+    dm = Toy2DMixtureDataModule(num_train=2560, num_val=512, batch_size=128)
+    dm.setup()
+    before = float(torch.stack([module._eval_loss(b, i)[0] for i, b in enumerate(dm.val_dataloader())]).mean())
+    trainer = Trainer(max_steps=200, logger=False, enable_progress_bar=False, enable_model_summary=False,
+                      enable_checkpointing=False, accelerator="cpu", limit_val_batches=0)
+    trainer.fit(module, datamodule=dm)
+    after = float(torch.stack([module._eval_loss(b, i)[0] for i, b in enumerate(dm.val_dataloader())]).mean())
+    assert after < 0.8 * before, (before, after)
+
+
+def test_python_made_module_records_its_parts(tmp_path):
+    m = GuidedFlowModule(small_net(), scheduler=VPScheduler(beta_min=0.2, beta_max=10.0), p_uncond=0.1)
+    hp = dict(m.hparams)
+    assert hp["net"] == {"class_path": "gf.nets.mlp.MLPVelocityNet",
+                         "init_args": {"dim": 2, "num_classes": 3, "width": 32, "depth": 2}}
+    assert hp["scheduler"] == {"class_path": "gf.paths.VPScheduler", "init_args": {"beta_min": 0.2, "beta_max": 10.0}}
+    trainer = Trainer(max_steps=1, logger=False, enable_progress_bar=False, enable_checkpointing=False,
+                      enable_model_summary=False, accelerator="cpu", limit_val_batches=0)
+    trainer.fit(m, datamodule=Toy2DMixtureDataModule(num_train=64, batch_size=32))
+    trainer.save_checkpoint(tmp_path / "m.ckpt")
+    m2 = GuidedFlowModule.load_from_checkpoint(tmp_path / "m.ckpt")
+    assert isinstance(m2.scheduler, VPScheduler) and m2.scheduler.beta_max == 10.0 and m2.p_uncond == 0.1
+
+
+@pytest.mark.parametrize("solver", ["euler", "midpoint", "heun", "rk4", "dopri5"])
+def test_sample_shapes_and_nfe(solver):
+    m = GuidedFlowModule(small_net(), scheduler=CosineScheduler(), data_shape=[2])
+    y = torch.tensor([0, 1, 2, 1])
+    sol = m.sample(cond=y, guidance=2.0, steps=5, solver=solver, return_solution=True)
+    assert sol.x.shape == (4, 2) and m.last_nfe == sol.nfe
+    if solver != "dopri5":
+        assert sol.nfe == 5 * {"euler": 1, "midpoint": 2, "heun": 2, "rk4": 4}[solver]
+    assert m.sample(num_samples=3, steps=2).shape == (3, 2)  # unconditional
+
+
+def test_sample_errors_are_clear():
+    m = GuidedFlowModule(small_net())
+    with pytest.raises(ValueError, match="shape"):
+        m.sample(cond=torch.tensor([0]))
+    with pytest.raises(ValueError, match="num_samples"):
+        m.sample()
+    with pytest.raises(ValueError, match="p_uncond"):
+        GuidedFlowModule(small_net(), p_uncond=1.2)
+    with pytest.raises(KeyError, match="'x'"):
+        unpack_batch({"image": torch.zeros(1)})
+
+
+def test_diffusion_module_checks_and_samplers():
+    with pytest.raises(ValueError, match="alpha_0 > 0"):
+        DiffusionModule(small_net(), scheduler=CondOTScheduler())
+    with pytest.raises(ValueError, match="sample_solver"):
+        DiffusionModule(small_net(), sample_solver="plms")
+    m = DiffusionModule(small_net(), data_shape=[2])
+    y = torch.tensor([0, 1, 2])
+    for solver, nfe in [("ddpm", 7), ("ddim", 7), ("euler", 7), ("heun", 14)]:
+        x = m.sample(cond=y, guidance=1.5, steps=7, solver=solver)
+        assert x.shape == (3, 2) and torch.isfinite(x).all() and m.last_nfe == nfe
+    known = Known(torch.tensor([True, False]), torch.tensor([0.25, 0.0]))
+    for solver in ("ddpm", "ddim", "midpoint"):
+        x = m.sample(cond=y, guidance=2.0, steps=6, solver=solver, known=known)
+        assert torch.equal(x[:, 0], torch.full((3,), 0.25))
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    x0 = torch.randn(3, 2)
+    assert torch.equal(m.sample(cond=y, x0=x0, steps=4, generator=g1), m.sample(cond=y, x0=x0, steps=4, generator=g2))
