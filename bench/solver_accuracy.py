@@ -15,7 +15,6 @@ import json
 import sys
 from pathlib import Path
 
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler  # noqa: E402
@@ -36,7 +35,7 @@ def main() -> None:
     for name in a.schedulers.split(","):
         sched = SCHEDULERS[name]()
         oracle = GaussianOracle(sched, mu, sigma)
-        f = lambda t, x: oracle(t, x)  # noqa: E731
+        f = oracle  # called as f(t, x)
         x0 = start_noise(sched, mu, sigma, 512)
         ref = odeint(f, x0, method="dopri5", atol=1e-10, rtol=1e-10).x
         for method in FIXED_STEP_SOLVERS:

@@ -1,7 +1,12 @@
 # The paper's illustrative example (fig:guidance_weight_2d): a 2-D mixture of three Gaussians,
 # conditioned on the component index, trained with FM-OT and p_uncond = 0.2.
 #   gf fit -c configs/toy2d.yaml
-#   gf sample --ckpt runs/toy2d/checkpoints/last.ckpt --guidance 1,2,3,4
+#   gf sample --ckpt runs/toy2d/checkpoints --guidance 1,2,3,4
+# One line switches the method:
+#   FM-CS: the `scheduler:` line (or --model.init_args.scheduler gf.paths.CosineScheduler)
+#   DDPM:  the `model: class_path:` line -> gf.diffusion.DiffusionModule (eps prediction, VP scheduler by
+#          default); configs/toy2d_ddpm.yaml is that config. (Overriding class_path on the command line
+#          does not work here: jsonargparse re-checks init_args before resolving ${...} and drops `net`.)
 seed_everything: 0
 trainer:
   default_root_dir: runs/toy2d
@@ -28,6 +33,7 @@ trainer:
         save_last: true
         every_n_train_steps: 1000
         save_top_k: -1
+    - class_path: gf.callbacks.SamplesWriter  # used by `gf predict`
 model:
   class_path: gf.module.GuidedFlowModule
   init_args:
@@ -38,8 +44,7 @@ model:
         num_classes: ${.....data.init_args.num_components}
         width: 128
         depth: 3
-    scheduler:
-      class_path: gf.paths.CondOTScheduler
+    scheduler: null  # FM-OT (gf.paths.CondOTScheduler); DiffusionModule's default is gf.paths.VPScheduler
     p_uncond: 0.2
     optimizer:
       class_path: torch.optim.Adam

@@ -127,7 +127,7 @@ def evaluate_main(argv: Sequence[str]):
     return task_cls().run(args)
 
 
-USAGE = """usage: gf {fit,validate,test,predict,sample,evaluate} ...
+USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...
 
   gf fit -c CONFIG [--key value ...]      train (LightningCLI; also validate, test, predict)
   gf sample --ckpt CKPT [--guidance ...]  samples at several guidance weights -> .pt/.npz + PNG

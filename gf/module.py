@@ -229,10 +229,11 @@ class GuidedFlowModule(LightningModule):
         self.log("test/loss", loss, batch_size=b, sync_dist=True)
         return loss
 
-    def predict_step(self, batch: Any, batch_idx: int) -> Tensor:
-        """Samples for the conditions of a batch (its ``cond``) with the module's ``sample_*`` defaults."""
+    def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
+        """``{"samples", "cond"}`` for the conditions of a batch, with the module's ``sample_*`` defaults."""
         x1, cond = unpack_batch(batch)
-        return self.sample(cond=cond, num_samples=x1.shape[0] if cond is None else None)
+        samples = self.sample(cond=cond, num_samples=x1.shape[0] if cond is None else None)
+        return {"samples": samples, "cond": cond}
 
     def configure_optimizers(self):
         if self.optimizer_factory is None:

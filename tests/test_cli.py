@@ -94,3 +94,28 @@ def test_evaluate_toy2d(trained):
     assert [(r["guidance"], r["steps"], r["nfe"]) for r in rows] == [(1.0, 4, 8), (3.0, 4, 8), (1.0, 8, 16), (3.0, 8, 16)]
     assert all(0.0 <= r["class_agreement"] <= 1.0 for r in rows)
     assert out.with_suffix(".csv").is_file()
+
+
+def test_predict_writes_samples(trained):
+    gf("predict", "-c", CONFIG, "--trainer.default_root_dir", trained / "run", "--data.init_args.num_val", 300,
+       "--ckpt_path", trained / "run" / "checkpoints" / "last.ckpt", cwd=trained)
+    pred = torch.load(trained / "run" / "predictions_rank0.pt", weights_only=False)
+    assert pred["samples"].shape == (300, 2) and pred["cond"].shape == (300,) and pred["nfe"] == 40
+
+
+def test_usage_lists_every_subcommand(tmp_path):
+    proc = gf("--help", cwd=tmp_path)
+    for word in ("fit", "validate", "test", "predict", "sample", "evaluate", "toy2d"):
+        assert word in proc.stdout
+
+
+def test_ddpm_config_trains_and_samples(tmp_path):
+    cfg = ROOT / "configs" / "toy2d_ddpm.yaml"
+    gf("fit", "-c", cfg, "--trainer.max_steps", 20, "--data.init_args.num_train", 1000, cwd=tmp_path)
+    ckpts = tmp_path / "runs" / "toy2d_ddpm" / "checkpoints"
+    for solver, steps, nfe in [("ddpm", 10, 10), ("ddim", 10, 10), ("heun", 5, 10)]:
+        out = tmp_path / f"{solver}.pt"
+        proc = gf("sample", "--ckpt", ckpts, "--num-samples", 20, "--guidance", "1,2", "--solver", solver,
+                  "--steps", steps, "--out", out, cwd=tmp_path)
+        assert json.loads(proc.stdout.strip().splitlines()[-1])["nfe"] == [nfe, nfe]
+        assert torch.isfinite(torch.load(out, weights_only=False)["samples"]).all()

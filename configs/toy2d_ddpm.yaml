@@ -1,0 +1,60 @@
+# The DDPM baseline on the illustrative example: configs/toy2d.yaml with the model's class_path switched
+# to gf.diffusion.DiffusionModule (eps prediction, VP scheduler), sampled with ancestral DDPM.
+#   gf fit -c configs/toy2d_ddpm.yaml
+#   gf sample --ckpt runs/toy2d_ddpm/checkpoints --guidance 1,2,3,4
+seed_everything: 0
+trainer:
+  default_root_dir: runs/toy2d_ddpm
+  max_steps: 3000
+  max_epochs: -1
+  accelerator: auto
+  devices: 1
+  log_every_n_steps: 50
+  val_check_interval: 1000
+  check_val_every_n_epoch: null
+  enable_progress_bar: false
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: ${...default_root_dir}
+      name: logs
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+      init_args:
+        decay: 0.999
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: ${....default_root_dir}/checkpoints
+        save_last: true
+        every_n_train_steps: 1000
+        save_top_k: -1
+    - class_path: gf.callbacks.SamplesWriter  # used by `gf predict`
+model:
+  class_path: gf.diffusion.DiffusionModule
+  init_args:
+    net:
+      class_path: gf.nets.MLPVelocityNet
+      init_args:
+        dim: 2
+        num_classes: ${.....data.init_args.num_components}
+        width: 128
+        depth: 3
+    scheduler: null  # VP (gf.paths.VPScheduler, beta_min 0.1, beta_max 20), the paper's DDPM schedule
+    p_uncond: 0.2
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args:
+        lr: 0.001
+    data_shape: [2]
+    sample_steps: 50
+    sample_solver: ddpm
+data:
+  class_path: datamodules.toy2d.Toy2DMixtureDataModule
+  init_args:
+    num_components: 3
+    radius: 1.0
+    std: 0.35
+    num_train: 20000
+    num_val: 2000
+    batch_size: 256
+    seed: 0
