@@ -13,7 +13,7 @@ class SamplesWriter(BasePredictionWriter):
     """Writes the samples of ``gf predict`` to ``{output_dir}/predictions_rank{R}.pt``.
 
     The file holds ``samples`` and ``cond`` (all predict batches concatenated, in the order of
-    ``batch_indices``) with the NFE and sampler settings; ``output_dir`` defaults to the trainer's
+    ``batch_indices``) with the NFE of every batch and the sampler settings; ``output_dir`` defaults to the trainer's
     ``default_root_dir``.
     """
 
@@ -28,5 +28,6 @@ class SamplesWriter(BasePredictionWriter):
         conds = [p["cond"] for p in predictions if p.get("cond") is not None]
         cond = torch.cat([c.cpu() for c in conds]) if conds and all(isinstance(c, torch.Tensor) for c in conds) else conds
         path = out / f"predictions_rank{trainer.global_rank}.pt"
-        torch.save({"samples": samples, "cond": cond, "batch_indices": batch_indices, "nfe": pl_module.last_nfe, "guidance": pl_module.sample_guidance,
+        torch.save({"samples": samples, "cond": cond, "batch_indices": batch_indices,
+                    "nfe": [p["nfe"] for p in predictions], "guidance": pl_module.sample_guidance,
                     "steps": pl_module.sample_steps, "solver": pl_module.sample_solver}, path)

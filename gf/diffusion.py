@@ -102,19 +102,28 @@ class DiffusionModule(GuidedFlowModule):
         x1 = self.path.epsilon_to_x1(eps, x, t)
         return x1.clamp(-self.clip_x1, self.clip_x1) if self.clip_x1 is not None else x1
 
-    def _integrate(self, x0, cond, guidance, steps, solver, known, atol, rtol, generator) -> ODESolution:
+    def _integrate(self, x0, cond, guidance, *, steps, solver, generator, **ode) -> ODESolution:
         if solver not in DIFFUSION_SAMPLERS:
-            return super()._integrate(x0, cond, guidance, steps, solver, known, atol, rtol, generator)
-        if steps is None or int(steps) < 1:
+            return super()._integrate(x0, cond, guidance, steps=steps, solver=solver, generator=generator, **ode)
+        if ode.get("t_grid") is not None:
+            grid = torch.as_tensor(ode["t_grid"], dtype=x0.dtype, device=x0.device)
+            if grid.ndim != 1 or grid.numel() < 2 or not bool((grid[1:] > grid[:-1]).all()):
+                raise ValueError("t_grid for ddpm/ddim must be a strictly increasing 1-D sequence of >= 2 times")
+        elif steps is None or int(steps) < 1:
             raise ValueError(f"{solver} needs steps >= 1, got {steps}")
-        return self._discrete_sample(x0, cond, guidance, int(steps), solver, known, generator)
+        else:
+            grid = torch.linspace(0.0, 1.0, int(steps) + 1, dtype=x0.dtype, device=x0.device)
+        return self._discrete_sample(x0, cond, guidance, grid, solver, Known.of(ode.get("known"), x0), generator,
+                                     ode.get("return_trajectory", False))
 
     def _discrete_sample(
-        self, x: Tensor, cond, guidance, steps: int, solver: str, known: Known | None, generator
+        self, x: Tensor, cond, guidance, grid: Tensor, solver: str, known: Known | None, generator,
+        return_trajectory: bool,
     ) -> ODESolution:
-        grid = torch.linspace(0.0, 1.0, steps + 1, dtype=x.dtype, device=x.device)
+        steps = grid.numel() - 1
         if known is not None:
             x = known.apply(x)
+        states = [x] if return_trajectory else None
         for i in range(steps):
             t, s = grid[i], grid[i + 1]
             ct, cs = self.scheduler(t), self.scheduler(s)
@@ -131,5 +140,8 @@ class DiffusionModule(GuidedFlowModule):
                 x = mean + self.temperature * std * torch.randn(x.shape, dtype=x.dtype, device=x.device, generator=generator)
             if known is not None:
                 x = known.apply(x)
-        return ODESolution(x=x, nfe=steps)
+            if states is not None:
+                states.append(x)
+        traj = torch.stack(states) if states is not None else None
+        return ODESolution(x=x, nfe=steps, t=grid if return_trajectory else None, trajectory=traj)
 

@@ -21,6 +21,7 @@ so ``GuidedFlowModule.load_from_checkpoint(path)`` yields the EMA weights and
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 import os
@@ -32,7 +33,7 @@ from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 
-from gf.guidance import batch_size_of, guided_velocity, sample_null_mask
+from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
 from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, odeint
 
@@ -83,6 +84,18 @@ def _class_spec(obj: Any) -> dict[str, Any] | None:
     return {"class_path": path, "init_args": args}
 
 
+def _factory_spec(factory: Any) -> dict[str, Any] | None:
+    """``{"class_path", "init_args"}`` for an optimizer/LR-scheduler factory given as a class or a partial of one."""
+    kwargs: dict[str, Any] = {}
+    if isinstance(factory, functools.partial) and not factory.args:
+        factory, kwargs = factory.func, dict(factory.keywords)
+    if not isinstance(factory, type):
+        return None
+    if not all(isinstance(v, (int, float, str, bool, type(None), list, tuple)) for v in kwargs.values()):
+        return None
+    return {"class_path": f"{factory.__module__}.{factory.__qualname__}", "init_args": kwargs}
+
+
 def _recorded_class(checkpoint_path: Any, cls: type) -> type:
     """The module class named by a checkpoint's ``_class_path`` hyper-parameter (``cls`` when absent)."""
     if not isinstance(checkpoint_path, (str, os.PathLike)):
@@ -124,7 +137,7 @@ class GuidedFlowModule(LightningModule):
         data_shape: Sequence[int] | None = None,
         sample_guidance: float = 1.0,
         sample_steps: int = 10,
-        sample_solver: str = "midpoint",
+        sample_solver: str = "euler",
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
@@ -160,9 +173,17 @@ class GuidedFlowModule(LightningModule):
                 unresolved.append(key)
             else:
                 self._hparams[key] = spec
-        for key in ("optimizer", "lr_scheduler"):  # factories: not needed to sample; pass them again to resume
-            if self._hparams.get(key) is not None and not isinstance(self._hparams[key], dict):
-                self._hparams[key] = None
+        for key in ("optimizer", "lr_scheduler"):
+            value = self._hparams.get(key)
+            if value is None or isinstance(value, dict):
+                continue
+            self._hparams[key] = _factory_spec(value)
+            if self._hparams[key] is None:
+                warnings.warn(
+                    f"{key} {value!r} is not a class or functools.partial of one, so the checkpoint cannot record it; "
+                    f"a module loaded from it trains with the default {key} unless you pass {key}= again",
+                    stacklevel=3,
+                )
         if unresolved:
             warnings.warn(
                 f"cannot record constructor arguments of {unresolved}; load_from_checkpoint will need them passed "
@@ -196,12 +217,18 @@ class GuidedFlowModule(LightningModule):
         x0 = torch.randn(x1.shape, device=x1.device, dtype=x1.dtype, generator=generator)
         null_mask = sample_null_mask(b, self.p_uncond, device=x1.device, generator=generator)
         ps = self.path.sample(x0=x0, x1=x1, t=t)
-        pred = self.net(t, ps.x_t, cond, null_mask=null_mask)
+        pred = call_net(self.net, t, ps.x_t, cond, null_mask if cond is not None else None)
         return self.regression_loss(pred, ps)
 
     def regression_loss(self, pred: Tensor, ps) -> Tensor:
         """Velocity regression ``||u_theta - dx_t||^2``."""
         return torch.mean((pred - ps.dx_t) ** 2)
+
+    def on_train_start(self) -> None:
+        # seed_everything gives every rank the same seed; offset it so that the t, x0 and dropout draws of
+        # different ranks are independent (the data already differ through the distributed sampler)
+        if self.trainer.world_size > 1:
+            torch.manual_seed((torch.initial_seed() + 1_000_003 * self.trainer.global_rank) % 2**63)
 
     def _record_shape(self, x1: Tensor) -> None:
         if self.data_shape is None:
@@ -216,7 +243,8 @@ class GuidedFlowModule(LightningModule):
 
     def _eval_loss(self, batch: Any, batch_idx: int) -> Tensor:
         x1, cond = unpack_batch(batch)
-        g = torch.Generator(device=x1.device).manual_seed(1234 + batch_idx)  # same draws every epoch
+        # the same draws every epoch (and on every rank: each rank sees different validation data)
+        g = torch.Generator(device=x1.device).manual_seed(1234 + batch_idx)
         return self.loss(x1, cond, generator=g), x1.shape[0]
 
     def validation_step(self, batch: Any, batch_idx: int) -> Tensor:
@@ -230,10 +258,10 @@ class GuidedFlowModule(LightningModule):
         return loss
 
     def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
-        """``{"samples", "cond"}`` for the conditions of a batch, with the module's ``sample_*`` defaults."""
+        """``{"samples", "cond", "nfe"}`` for the conditions of a batch, with the module's ``sample_*`` defaults."""
         x1, cond = unpack_batch(batch)
         samples = self.sample(cond=cond, num_samples=x1.shape[0] if cond is None else None)
-        return {"samples": samples, "cond": cond}
+        return {"samples": samples, "cond": cond, "nfe": self.last_nfe}
 
     def configure_optimizers(self):
         if self.optimizer_factory is None:
@@ -278,38 +306,39 @@ class GuidedFlowModule(LightningModule):
         steps: int | None = None,
         solver: str | None = None,
         noise_std: float = 1.0,
-        known: Known | None = None,
+        known: Known | tuple[Tensor, Tensor] | None = None,
         num_samples: int | None = None,
         shape: Sequence[int] | None = None,
         generator: torch.Generator | None = None,
         x0: Tensor | None = None,
+        t_grid: Tensor | Sequence[float] | None = None,
         atol: float = 1e-5,
         rtol: float = 1e-5,
+        return_trajectory: bool = False,
         return_solution: bool = False,
     ) -> Tensor | ODESolution:
         """Sample ``x1`` by integrating the guided field from ``x0 ~ N(0, noise_std^2 I)`` (``w = 1``: unguided).
 
         ``cond`` is a batch of conditions (one sample each) or ``None`` (unconditional, give ``num_samples``).
-        ``solver`` is any :data:`gf.solvers.METHODS`; adaptive ones ignore ``steps``. The NFE used is stored in
-        ``self.last_nfe``; ``return_solution=True`` returns the whole :class:`gf.solvers.ODESolution`.
+        ``solver`` is any :data:`gf.solvers.METHODS`; adaptive ones ignore ``steps``; ``t_grid`` replaces the
+        uniform grid. ``known`` (a :class:`gf.solvers.Known` or ``(mask, values)``) holds coordinates fixed.
+        The NFE used is stored in ``self.last_nfe``; ``return_solution=True`` returns the whole
+        :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``).
         """
         guidance = self.sample_guidance if guidance is None else guidance
         solver = self.sample_solver if solver is None else solver
         steps = self.sample_steps if steps is None else steps
         if x0 is None:
             x0 = self._noise(cond, num_samples, shape, noise_std, generator)
-        sol = self._integrate(x0, cond, guidance, steps, solver, known, atol, rtol, generator)
+        sol = self._integrate(
+            x0, cond, guidance, steps=steps, solver=solver, generator=generator, t_grid=t_grid, known=known,
+            atol=atol, rtol=rtol, return_trajectory=return_trajectory,
+        )
         self.last_nfe = sol.nfe
         return sol if return_solution else sol.x
 
-    def _integrate(self, x0, cond, guidance, steps, solver, known, atol, rtol, generator) -> ODESolution:
-        """Solve the sampling ODE (``generator`` is for stochastic samplers in subclasses)."""
-        return odeint(
-            lambda t, x: self.velocity(t, x, cond, guidance),
-            x0,
-            method=solver,
-            steps=None if solver in ADAPTIVE_METHODS else steps,
-            known=known,
-            atol=atol,
-            rtol=rtol,
-        )
+    def _integrate(self, x0, cond, guidance, *, steps, solver, generator, **ode) -> ODESolution:
+        """Solve the sampling ODE; ``ode`` are :func:`gf.solvers.odeint` options (``generator``: for subclasses)."""
+        fixed_grid = solver in ADAPTIVE_METHODS or ode.get("t_grid") is not None
+        return odeint(lambda t, x: self.velocity(t, x, cond, guidance), x0, method=solver,
+                      steps=None if fixed_grid else steps, **ode)

@@ -89,7 +89,7 @@ class CosineScheduler(Scheduler):
         half_pi = math.pi / 2
         return SchedulerOutput(
             alpha_t=torch.sin(half_pi * t),
-            sigma_t=torch.cos(half_pi * t),
+            sigma_t=torch.cos(half_pi * t).clamp(min=0.0),  # cos(pi/2) is -4e-8 in float32
             d_alpha_t=half_pi * torch.cos(half_pi * t),
             d_sigma_t=-half_pi * torch.sin(half_pi * t),
         )
@@ -118,13 +118,19 @@ class VPScheduler(Scheduler):
         self.beta_min = float(beta_min)
         self.beta_max = float(beta_max)
 
+    def log_zeta(self, s: Tensor) -> Tensor:
+        return -0.25 * s**2 * (self.beta_max - self.beta_min) - 0.5 * s * self.beta_min
+
     def zeta(self, s: Tensor) -> Tensor:
-        return torch.exp(-0.25 * s**2 * (self.beta_max - self.beta_min) - 0.5 * s * self.beta_min)
+        return torch.exp(self.log_zeta(s))
 
     def __call__(self, t: Tensor) -> SchedulerOutput:
         s = 1 - t
-        alpha = self.zeta(s)
-        sigma = torch.sqrt(torch.clamp(1 - alpha**2, min=0.0))
+        log_alpha = self.log_zeta(s)
+        alpha = torch.exp(log_alpha)
+        # sigma = sqrt(1 - alpha^2) via expm1: no cancellation near t = 1, so sigma > 0 (and d_sigma finite)
+        # for every float32 t < 1
+        sigma = torch.sqrt(torch.clamp(-torch.expm1(2 * log_alpha), min=0.0))
         # d/dt zeta(1 - t) = zeta(1 - t) * ((1 - t) (beta_max - beta_min) / 2 + beta_min / 2)
         d_alpha = alpha * (0.5 * s * (self.beta_max - self.beta_min) + 0.5 * self.beta_min)
         d_sigma = -alpha * d_alpha / sigma

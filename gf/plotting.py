@@ -44,7 +44,10 @@ def _scatter(plt, samples, guidance, cond, path, nfe, title):
     for i, ax in enumerate(axes[0]):
         pts = samples[i].cpu()
         c = cond.cpu().numpy() if cond is not None else None
-        ax.scatter(pts[:, 0], pts[:, 1], c=c, s=2, cmap="tab10" if c is not None else None, vmin=0, vmax=9, alpha=0.6)
+        n_cls = int(c.max()) + 1 if c is not None and c.size else 1
+        cmap = "tab10" if n_cls <= 10 else ("tab20" if n_cls <= 20 else "turbo")
+        ax.scatter(pts[:, 0], pts[:, 1], c=c, s=2, cmap=cmap if c is not None else None,
+                   vmin=0, vmax=max(n_cls - 1, 9) if n_cls <= 10 else n_cls - 1, alpha=0.6)
         label = f"w = {guidance[i]:g}" + (f"  (NFE {nfe[i]})" if nfe is not None else "")
         ax.set_title(label)
         ax.set_xlim(-lim, lim)

@@ -58,12 +58,17 @@ def class_conditions(module) -> int | None:
 
 @dataclass
 class SweepResult:
-    """Samples ``(W, N, *shape)`` for each guidance weight, the conditions ``(N,)`` and the NFE per weight."""
+    """Samples ``(W, N, *shape)`` for each guidance weight, the conditions ``(N,)`` and the NFE per weight.
+
+    ``nfe[i]`` is the NFE of weight ``i`` per sample: exact for fixed-step solvers; for adaptive ones, whose
+    batches can take different numbers of steps, the sample-weighted mean, with every batch's count in
+    ``meta["nfe_per_batch"]``.
+    """
 
     samples: Tensor
     guidance: list[float]
     cond: Tensor | None
-    nfe: list[int]
+    nfe: list[float]
     meta: dict[str, Any] = field(default_factory=dict)
 
 
@@ -82,15 +87,16 @@ def sample_sweep(
     n = cond.shape[0] if cond is not None else num_samples
     if n is None:
         raise ValueError("sample_sweep needs cond or num_samples")
-    device = next(module.parameters()).device
+    param = next(module.parameters())
+    device = param.device
     shape = module.data_shape
     if shape is None:
         raise ValueError("the module does not know its data shape (train it, or set data_shape)")
     g = torch.Generator(device="cpu").manual_seed(seed)
-    x0 = noise_std * torch.randn((n, *shape), generator=g)
-    out, nfes = [], []
+    x0 = noise_std * torch.randn((n, *shape), generator=g, dtype=param.dtype)
+    out, nfes, per_batch = [], [], []
     for w in guidance:
-        chunks, nfe = [], 0
+        chunks, counts = [], []
         gen = torch.Generator(device=device).manual_seed(seed + 1)  # for stochastic samplers (DDPM)
         for i in range(0, n, batch_size):
             c = cond[i : i + batch_size].to(device) if cond is not None else None
@@ -99,14 +105,17 @@ def sample_sweep(
                 generator=gen, return_solution=True,
             )
             chunks.append(sol.x.cpu())
-            nfe = sol.nfe
+            counts.append((sol.nfe, sol.x.shape[0]))
         out.append(torch.cat(chunks))
-        nfes.append(nfe)
+        per_batch.append([c for c, _ in counts])
+        nfe_values = {c for c, _ in counts}
+        nfes.append(counts[0][0] if len(nfe_values) == 1 else sum(c * k for c, k in counts) / n)
     meta = {
         "steps": steps if steps is not None else module.sample_steps,
         "solver": solver if solver is not None else module.sample_solver,
         "seed": seed,
         "noise_std": noise_std,
+        "nfe_per_batch": per_batch,
     }
     return SweepResult(samples=torch.stack(out), guidance=[float(w) for w in guidance], cond=cond, nfe=nfes, meta=meta)
 

@@ -58,13 +58,37 @@ class Known:
     mask: Tensor
     values: Tensor
 
+    def to(self, like: Tensor) -> "Known":
+        """The same constraint with ``mask`` on ``like``'s device and ``values`` in its dtype and device."""
+        return Known(mask=torch.as_tensor(self.mask, dtype=torch.bool, device=like.device),
+                     values=torch.as_tensor(self.values).to(like))
+
     def apply(self, x: Tensor) -> Tensor:
         """Reset the known coordinates of ``x`` to their values."""
-        return torch.where(self.mask, self.values.to(x.dtype), x)
+        return torch.where(self.mask, self.values, x)
 
     def zero(self, u: Tensor) -> Tensor:
         """Zero the velocity of the known coordinates."""
         return torch.where(self.mask, torch.zeros((), dtype=u.dtype, device=u.device), u)
+
+    @classmethod
+    def of(cls, known: "Known | tuple[Tensor, Tensor] | None", like: Tensor) -> "Known | None":
+        """Accept a :class:`Known`, a ``(mask, values)`` pair or ``None``; move it to ``like``."""
+        if known is None:
+            return None
+        if not isinstance(known, Known):
+            if not (isinstance(known, (tuple, list)) and len(known) == 2):
+                raise TypeError(f"known must be a gf.solvers.Known or a (mask, values) pair, got {type(known).__name__}")
+            known = cls(*known)
+        known = known.to(like)
+        try:
+            torch.broadcast_shapes(known.mask.shape, known.values.shape, like.shape)
+        except RuntimeError:
+            raise ValueError(
+                f"known mask {tuple(known.mask.shape)} and values {tuple(known.values.shape)} do not broadcast to "
+                f"the state's shape {tuple(like.shape)}"
+            ) from None
+        return known
 
 
 @dataclass
@@ -188,7 +212,7 @@ def odeint(
     method: str = "euler",
     steps: int | None = None,
     t_grid: Tensor | Sequence[float] | None = None,
-    known: Known | None = None,
+    known: Known | tuple[Tensor, Tensor] | None = None,
     atol: float = 1e-5,
     rtol: float = 1e-5,
     return_trajectory: bool = False,
@@ -196,13 +220,15 @@ def odeint(
     """Integrate ``dx/dt = velocity_fn(t, x)`` from ``x0`` over ``t_grid`` (default: ``steps`` uniform steps on [0, 1]).
 
     ``velocity_fn(t, x)`` receives ``t`` as a 0-dim tensor. For adaptive methods ``t_grid`` gives the output
-    times (default ``[0, 1]``) and ``steps`` must be ``None``. Returns an :class:`ODESolution` with the exact NFE.
+    times (default ``[0, 1]``) and ``steps`` must be ``None``. ``known`` is a :class:`Known` or a
+    ``(mask, values)`` pair, moved to ``x0``'s device and dtype. Returns an :class:`ODESolution` with the exact NFE.
     """
     if method not in METHODS:
         raise ValueError(f"unknown ODE method {method!r}; choose one of {', '.join(METHODS)}")
     if method in ADAPTIVE_METHODS and steps is not None:
         raise ValueError(f"adaptive method {method!r} chooses its own steps; pass steps=None (use atol/rtol)")
     grid = _time_grid(x0, method, steps, t_grid)
+    known = Known.of(known, x0)
     field = _CountingField(velocity_fn, known)
     x = known.apply(x0) if known is not None else x0
 

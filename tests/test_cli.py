@@ -100,7 +100,7 @@ def test_predict_writes_samples(trained):
     gf("predict", "-c", CONFIG, "--trainer.default_root_dir", trained / "run", "--data.init_args.num_val", 300,
        "--ckpt_path", trained / "run" / "checkpoints" / "last.ckpt", cwd=trained)
     pred = torch.load(trained / "run" / "predictions_rank0.pt", weights_only=False)
-    assert pred["samples"].shape == (300, 2) and pred["cond"].shape == (300,) and pred["nfe"] == 40
+    assert pred["samples"].shape == (300, 2) and pred["cond"].shape == (300,) and pred["nfe"] == [40, 40]
 
 
 def test_usage_lists_every_subcommand(tmp_path):

@@ -114,3 +114,40 @@ def test_embeddings_use_the_learned_null():
     assert torch.all(out[0] == 7.0) and not torch.all(out[1] == 7.0)
     with pytest.raises(ValueError, match="2 features"):
         vec(torch.randn(3, 5))
+
+
+class PlainNet(nn.Module):
+    """A network with the bare ``net(t, x, cond)`` signature (no null_mask)."""
+
+    def __init__(self):
+        super().__init__()
+        self.inner = MLPVelocityNet(dim=2, num_classes=3, width=32, depth=2)
+        self.calls = []
+
+    def forward(self, t, x, cond):
+        self.calls.append(None if cond is None else cond.shape[0])
+        return self.inner(t, x, cond)
+
+
+def test_plain_net_without_null_mask_is_supported():
+    torch.manual_seed(0)
+    net = PlainNet()
+    x, t, y = torch.randn(6, 2), torch.rand(6), torch.randint(0, 3, (6,))
+    out = guided_velocity(net, t, x, y, 2.5)
+    assert torch.allclose(out, -1.5 * net.inner(t, x, None) + 2.5 * net.inner(t, x, y), atol=1e-6)
+    m = GuidedFlowModule(net, p_uncond=0.5)
+    net.calls.clear()
+    torch.manual_seed(1)
+    loss = m.loss(torch.randn(64, 2), torch.randint(0, 3, (64,)))
+    assert torch.isfinite(loss) and net.calls[1] is None and 0 < net.calls[0] < 64  # split: cond part + null part
+    # the split forward gives what the masked forward gives
+    from gf.guidance import call_net
+
+    mask = torch.tensor([True, False, True, False, False, True])
+    assert torch.allclose(call_net(net, t, x, y, mask), net.inner(t, x, y, null_mask=mask), atol=1e-6)
+
+
+def test_time_of_shape_one_broadcasts(setup):
+    net, x, _, y = setup
+    out = guided_velocity(net, torch.tensor([0.4]), x, y, 2.0)
+    assert torch.allclose(out, guided_velocity(net, torch.tensor(0.4), x, y, 2.0))

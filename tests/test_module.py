@@ -1,3 +1,5 @@
+from functools import partial
+
 import pytest
 import torch
 from lightning.pytorch import Callback, Trainer
@@ -42,7 +44,7 @@ def fit(module, tmp_path, max_steps, ckpt_path=None, probe=None):
 
 @pytest.mark.parametrize("cls", [GuidedFlowModule, DiffusionModule])
 def test_checkpoint_keeps_raw_and_ema_and_resumes_both(tmp_path, cls):
-    fit(cls(small_net(), optimizer=lambda p: torch.optim.Adam(p, lr=1e-2)), tmp_path, 20)
+    fit(cls(small_net(), optimizer=partial(torch.optim.Adam, lr=1e-2)), tmp_path, 20)
     last = tmp_path / "ckpt" / "last.ckpt"
     ckpt = torch.load(last, weights_only=True)
     ema, raw = ckpt["state_dict"], ckpt["current_model_state"]
@@ -55,7 +57,7 @@ def test_checkpoint_keeps_raw_and_ema_and_resumes_both(tmp_path, cls):
         assert torch.equal(v, ema[k])  # loading yields the EMA weights
 
     probe = Probe()
-    trainer = fit(cls(small_net(), optimizer=lambda p: torch.optim.Adam(p, lr=1e-2)), tmp_path, 40,
+    trainer = fit(cls(small_net(), optimizer=partial(torch.optim.Adam, lr=1e-2)), tmp_path, 40,
                   ckpt_path=str(last), probe=probe)
     assert trainer.global_step == 40
     for k in raw:
@@ -64,14 +66,16 @@ def test_checkpoint_keeps_raw_and_ema_and_resumes_both(tmp_path, cls):
 
 
 def test_training_lowers_validation_loss(tmp_path):
-    module = GuidedFlowModule(small_net(), optimizer=lambda p: torch.optim.Adam(p, lr=3e-3))
+    module = GuidedFlowModule(small_net(), optimizer=partial(torch.optim.Adam, lr=3e-3))
     dm = Toy2DMixtureDataModule(num_train=2560, num_val=512, batch_size=128)
     dm.setup()
-    before = float(torch.stack([module._eval_loss(b, i)[0] for i, b in enumerate(dm.val_dataloader())]).mean())
+    with torch.no_grad():
+        before = float(torch.stack([module._eval_loss(b, i)[0] for i, b in enumerate(dm.val_dataloader())]).mean())
     trainer = Trainer(max_steps=200, logger=False, enable_progress_bar=False, enable_model_summary=False,
                       enable_checkpointing=False, accelerator="cpu", limit_val_batches=0)
     trainer.fit(module, datamodule=dm)
-    after = float(torch.stack([module._eval_loss(b, i)[0] for i, b in enumerate(dm.val_dataloader())]).mean())
+    with torch.no_grad():
+        after = float(torch.stack([module._eval_loss(b, i)[0] for i, b in enumerate(dm.val_dataloader())]).mean())
     assert after < 0.8 * before, (before, after)
 
 
@@ -129,3 +133,36 @@ def test_diffusion_module_checks_and_samplers():
     g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
     x0 = torch.randn(3, 2)
     assert torch.equal(m.sample(cond=y, x0=x0, steps=4, generator=g1), m.sample(cond=y, x0=x0, steps=4, generator=g2))
+
+
+def test_optimizer_factories_are_recorded_when_possible():
+    import functools
+    import warnings
+
+    m = GuidedFlowModule(small_net(), optimizer=functools.partial(torch.optim.AdamW, lr=3e-4, weight_decay=0.01))
+    assert m.hparams["optimizer"] == {"class_path": "torch.optim.adamw.AdamW",
+                                      "init_args": {"lr": 3e-4, "weight_decay": 0.01}}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        GuidedFlowModule(small_net(), optimizer=lambda p: torch.optim.SGD(p, lr=0.1))
+    assert any("cannot record it" in str(w.message) for w in caught)
+
+
+@pytest.mark.parametrize("cls,solver", [(GuidedFlowModule, "heun"), (DiffusionModule, "ddim"), (DiffusionModule, "ddpm")])
+def test_sample_with_grid_and_trajectory(cls, solver):
+    m = cls(small_net(), data_shape=[2])
+    grid = torch.tensor([0.0, 0.2, 0.5, 0.9, 1.0])
+    sol = m.sample(cond=torch.tensor([0, 2]), guidance=2.0, solver=solver, t_grid=grid, return_trajectory=True,
+                   return_solution=True, known=(torch.tensor([False, True]), torch.tensor([0.0, -0.5])))
+    assert sol.trajectory.shape == (5, 2, 2) and torch.equal(sol.t, grid)
+    assert sol.nfe == 4 * (2 if solver == "heun" else 1)
+    assert torch.all(sol.trajectory[:, :, 1] == -0.5)
+
+
+def test_sweep_follows_module_dtype_and_reports_adaptive_nfe():
+    from gf.sampling import sample_sweep
+
+    m = GuidedFlowModule(small_net(), data_shape=[2]).double()
+    res = sample_sweep(m, [1.0, 2.0], torch.arange(3).repeat(4), solver="dopri5", batch_size=5)
+    assert res.samples.dtype == torch.float64 and res.samples.shape == (2, 12, 2)
+    assert len(res.meta["nfe_per_batch"][0]) == 3 and all(n > 0 for n in res.nfe)

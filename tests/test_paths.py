@@ -89,3 +89,12 @@ def test_path_checks_inputs():
         path.sample(torch.zeros(2, 3), torch.zeros(2, 4), torch.zeros(2))
     with pytest.raises(ValueError, match="time"):
         path.sample(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(3))
+
+
+def test_float32_endpoints_stay_finite():
+    t = torch.tensor([1 - 2**-24, 1 - 2**-20, 1.0], dtype=torch.float32)
+    c = VPScheduler()(t)
+    assert torch.all(c.sigma_t[:2] > 0) and torch.isfinite(c.d_sigma_t[:2]).all()
+    ref = VPScheduler()(t.double())
+    assert torch.allclose(c.sigma_t.double(), ref.sigma_t, rtol=1e-3)  # no cancellation in 1 - alpha^2
+    assert float(CosineScheduler()(torch.tensor(1.0)).sigma_t) >= 0.0

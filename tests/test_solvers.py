@@ -93,3 +93,23 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="monotone"):
         odeint(linear, X0, method="euler", t_grid=[0.0, 0.5, 0.4, 1.0])
     assert set(ADAPTIVE_METHODS) >= {"dopri5"}
+
+
+@pytest.mark.parametrize("method", ["midpoint", "heun", "rk4", "dopri5"])
+def test_known_values_reach_every_stage(method):
+    # x = (a, b), a held at v; da/dt = 5 (must be zeroed), db/dt = a. The constrained solution is b(1) = b(0) + v
+    # exactly; a solver that let `a` drift inside a step would see a != v in its later stages.
+    v = 0.7
+    f = lambda t, x: torch.stack([torch.full_like(x[:, 0], 5.0), x[:, 0]], dim=1)
+    x0 = torch.tensor([[-3.0, 1.0], [2.0, -1.0]], dtype=torch.float64)
+    known = (torch.tensor([True, False]), torch.tensor([v, 0.0], dtype=torch.float64))  # a (mask, values) pair
+    sol = odeint(f, x0, method=method, known=known, **({} if method == "dopri5" else {"steps": 3}))
+    assert torch.allclose(sol.x[:, 1], x0[:, 1] + v, atol=1e-6)
+    assert torch.equal(sol.x[:, 0], torch.full((2,), v, dtype=torch.float64))
+
+
+def test_known_shape_errors_are_clear():
+    with pytest.raises(ValueError, match="broadcast"):
+        odeint(linear, X0, steps=2, known=(torch.ones(3, dtype=torch.bool), torch.zeros(3)))
+    with pytest.raises(TypeError, match="mask, values"):
+        odeint(linear, X0, steps=2, known=torch.ones(2))

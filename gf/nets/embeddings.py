@@ -45,7 +45,9 @@ class ClassEmbedding(nn.Module):
     def forward(self, cond: Tensor | None, null_mask: Tensor | None = None, batch: int | None = None) -> Tensor:
         if cond is not None:
             cond = cond.long().reshape(-1)
-            if cond.numel() and (int(cond.min()) < 0 or int(cond.max()) >= self.num_classes):
+            # checked on CPU only: on an accelerator the check would sync every forward (and an out-of-range
+            # index fails in the embedding kernel anyway)
+            if cond.device.type == "cpu" and cond.numel() and (int(cond.min()) < 0 or int(cond.max()) >= self.num_classes):
                 raise ValueError(
                     f"class labels must be in [0, {self.num_classes - 1}], got [{int(cond.min())}, {int(cond.max())}]"
                 )
