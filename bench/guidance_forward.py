@@ -9,15 +9,13 @@ two-pass time / batched time (>1: batching is faster).
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import time
-from pathlib import Path
 
 import torch
 
 from gf.guidance import guided_velocity
 from gf.nets import MLPVelocityNet
+from gf.results import format_table, write_table
 
 
 def two_pass(net, t, x, y, w):
@@ -59,16 +57,8 @@ def main() -> None:
             batched, twop = min(tb), min(tt)
             rows.append({"batch": b, "width": a.width, "threads": a.threads, "batched_ms": batched * 1e3,
                          "two_pass_ms": twop * 1e3, "ratio": twop / batched})
-    print(f"{'batch':>6} {'batched ms':>11} {'two-pass ms':>12} {'ratio':>6}")
-    for r in rows:
-        print(f"{r['batch']:>6} {r['batched_ms']:>11.3f} {r['two_pass_ms']:>12.3f} {r['ratio']:>6.2f}")
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
+    print(format_table(rows, ["batch", "batched_ms", "two_pass_ms", "ratio"], floatfmt=".3f"))
+    write_table(rows, a.out)
 
 
 if __name__ == "__main__":

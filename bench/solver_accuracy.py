@@ -10,14 +10,13 @@ tolerance 1e-10 (in float64), with the NFE each solver reported. Writes bench/re
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import sys
 from pathlib import Path
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler  # noqa: E402
+from gf.results import format_table, write_table  # noqa: E402
 from gf.solvers import FIXED_STEP_SOLVERS, odeint  # noqa: E402
 from tests.gaussian import GaussianOracle, reference_gaussian, start_noise  # noqa: E402
 
@@ -47,16 +46,8 @@ def main() -> None:
             sol = odeint(f, x0, method="dopri5", atol=tol, rtol=tol)
             rows.append({"scheduler": name, "method": f"dopri5(tol={tol:g})", "steps": None, "nfe": sol.nfe,
                          "max_abs_err": float((sol.x - ref).abs().max())})
-    print(f"{'sched':>7} {'method':>18} {'steps':>5} {'NFE':>5} {'max abs err':>12}")
-    for r in rows:
-        print(f"{r['scheduler']:>7} {r['method']:>18} {str(r['steps'] or '-'):>5} {r['nfe']:>5} {r['max_abs_err']:>12.3e}")
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_suffix(".csv"), "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
+    print(format_table(rows, floatfmt=".3e"))
+    write_table(rows, a.out)
 
 
 if __name__ == "__main__":

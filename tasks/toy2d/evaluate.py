@@ -12,14 +12,13 @@ the known densities of :class:`datamodules.toy2d.GaussianMixture2D`:
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 from pathlib import Path
 
 import torch
 
 from datamodules.toy2d import GaussianMixture2D
 from gf.cli import float_list, int_list
+from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.tasks import Task
 
@@ -79,16 +78,6 @@ class Toy2DTask(Task):
                     "num_samples": int(y.numel()), "seed": args.seed, "checkpoint": str(args.ckpt),
                     **score(mixture, res.samples[i], y),
                 })
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with open(out.with_suffix(".csv"), "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        out.with_suffix(".json").write_text(json.dumps(rows, indent=2))
-        for r in rows:
-            print(
-                f"w={r['guidance']:<4g} steps={r['steps']:<3d} NFE={r['nfe']:<4d} "
-                f"agreement={r['class_agreement']:.3f} log_lik={r['cond_log_lik']:.3f} mean_dist={r['mean_dist']:.3f}"
-            )
+        write_table(rows, args.out)
+        print(format_table(rows, ["guidance", "steps", "nfe", "class_agreement", "cond_log_lik", "mean_dist"]))
         return rows
