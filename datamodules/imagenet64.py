@@ -1,0 +1,92 @@
+"""Downsampled ImageNet 64x64 (Chrabaszcz, Loshchilov & Hutter 2017) in its published npz format.
+
+Files ``train_data_batch_1.npz`` ... ``train_data_batch_10.npz`` and ``val_data.npz``, each with
+``data`` (uint8, ``N x 12288``, channel-planar: 4096 R, then G, then B values, row-major) and
+``labels`` (1..1000). Batches are ``(x, y)`` with ``x`` in [-1, 1] of shape ``(B, 3, 64, 64)``
+and ``y`` in 0..999; training images are flipped horizontally at random.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from lightning.pytorch import LightningDataModule
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
+
+TRAIN_FILES = tuple(f"train_data_batch_{i}.npz" for i in range(1, 11))
+VAL_FILE = "val_data.npz"
+
+
+def read_npz_batch(path: str | Path, image_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """``(images uint8 (N, 3, S, S), labels int64 (N,) in 0..999)`` from one downsampled-ImageNet npz file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"downsampled-ImageNet file not found: {path}")
+    try:
+        with np.load(path) as f:
+            missing = [k for k in ("data", "labels") if k not in f.files]
+            if missing:
+                raise KeyError(f"{path}: missing key(s) {missing}; expected 'data' and 'labels', found {f.files}")
+            data, labels = f["data"], np.asarray(f["labels"])
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable npz file ({e})") from e
+    d = 3 * image_size * image_size
+    if data.dtype != np.uint8 or data.ndim != 2 or data.shape[1] != d:
+        raise ValueError(f"{path}: key 'data' must be uint8 of shape (N, {d}), got {data.dtype} {data.shape}")
+    labels = labels.reshape(-1).astype(np.int64)
+    if labels.shape[0] != data.shape[0]:
+        raise ValueError(f"{path}: key 'labels' has {labels.shape[0]} entries for {data.shape[0]} images")
+    if labels.size and (labels.min() < 1 or labels.max() > 1000):
+        raise ValueError(f"{path}: key 'labels' must be in 1..1000, got [{labels.min()}, {labels.max()}]")
+    return data.reshape(-1, 3, image_size, image_size), labels - 1
+
+
+class NpzImageDataset(Dataset):
+    """The images of one npz batch file, as ``(x in [-1, 1], y)`` pairs."""
+
+    def __init__(self, path: str | Path, image_size: int = 64, flip: bool = False) -> None:
+        self.images, self.labels = read_npz_batch(path, image_size)
+        self.flip = flip
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    def __getitem__(self, i: int):
+        x = torch.from_numpy(self.images[i]).float() / 127.5 - 1.0
+        if self.flip and torch.rand(()) < 0.5:
+            x = x.flip(-1)
+        return x, int(self.labels[i])
+
+
+class ImageNet64DataModule(LightningDataModule):
+    """Downsampled ImageNet-64 from ``root`` (the published ``train_data_batch_*.npz`` and ``val_data.npz``)."""
+
+    num_classes = 1000
+    dataset_name = "imagenet64"
+
+    def __init__(self, root: str, batch_size: int = 256, num_workers: int = 4, image_size: int = 64,
+                 train_files: Sequence[str] = TRAIN_FILES, val_file: str = VAL_FILE) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.root, self.batch_size, self.num_workers, self.image_size = Path(root), batch_size, num_workers, image_size
+        self.train_files, self.val_file = list(train_files), val_file
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit"):
+            self.train_set = ConcatDataset(
+                [NpzImageDataset(self.root / f, self.image_size, flip=True) for f in self.train_files]
+            )
+        self.val_set = NpzImageDataset(self.root / self.val_file, self.image_size)
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(self.train_set, batch_size=self.batch_size, shuffle=True, drop_last=True,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(self.val_set, batch_size=self.batch_size, num_workers=self.num_workers)
+
+    def test_dataloader(self) -> DataLoader:
+        return self.val_dataloader()

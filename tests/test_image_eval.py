@@ -1,0 +1,170 @@
+"""The image evaluation plugin: Frechet distances, reference caching, class agreement, `gf evaluate`."""
+
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from torch import nn
+
+from datamodules.images import DigitsDataModule
+from tasks.image.classifier import load_classifier, save_classifier, train_classifier
+from tasks.image.metrics import InceptionFeatures, class_agreement, feature_stats, frechet_distance, reference_stats
+from tests.test_cli import ROOT, gf
+
+
+class StandIn(nn.Module):
+    """A small fixed feature map standing in for Inception in fast tests."""
+
+    num_features = 6
+    name = "standin"
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.register_buffer("w", torch.randn(64, 6, generator=g))
+
+    def forward(self, x):
+        return torch.tanh(x.flatten(1)[:, :64].float() @ self.w)
+
+
+def closed_form_fd(a, b):
+    mu1, mu2 = a.mean(0), b.mean(0)
+    s1, s2 = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
+    covmean = scipy.linalg.sqrtm(s1 @ s2).real
+    return float(((mu1 - mu2) ** 2).sum() + np.trace(s1 + s2 - 2 * covmean))
+
+
+@pytest.fixture(scope="module")
+def digits():
+    dm = DigitsDataModule()
+    dm.setup()
+    return dm
+
+
+def test_frechet_distance_matches_closed_form(digits):
+    ext = StandIn()
+    real, fake = digits.train_x[:600], (digits.train_x[600:1200] * 0.7 + 0.1)
+    mu, sigma = feature_stats(ext, real)
+    fd = frechet_distance(ext, (mu, sigma, real.shape[0]), fake)
+    ref = closed_form_fd(ext(real).double().numpy(), ext(fake).double().numpy())
+    assert fd == pytest.approx(ref, rel=1e-3, abs=1e-6)
+    same = frechet_distance(ext, (mu, sigma, real.shape[0]), digits.train_x[600:1200])
+    assert same < fd / 5  # same distribution scores far lower than a shifted one
+
+
+def test_reference_stats_are_cached(digits, tmp_path):
+    ext = StandIn()
+    mu, sigma, n, path = reference_stats(ext, digits.train_x[:300], "digits", tmp_path)
+    assert path.is_file() and n == 300 and "digits_standin_n300" in path.name
+
+    class Exploding(StandIn):
+        def forward(self, x):
+            raise AssertionError("the cache must be used")
+
+    mu2, sigma2, _, path2 = reference_stats(Exploding(), digits.train_x[:300], "digits", tmp_path)
+    assert path2 == path and np.array_equal(mu, mu2) and np.array_equal(sigma, sigma2)
+    _, _, _, other = reference_stats(ext, digits.train_x[1:301], "digits", tmp_path)
+    assert other != path  # another reference subset gets its own entry
+
+
+def test_classifier_and_class_agreement(digits, tmp_path):
+    model, acc = train_classifier(digits.train_x, digits.train_y, digits.val_x, digits.val_y, 10, epochs=10,
+                                  log=lambda *_: None)
+    assert acc > 0.8
+    path = save_classifier(model, tmp_path / "clf.pt", dataset="digits")
+    loaded, meta = load_classifier(path)
+    assert meta["dataset"] == "digits" and loaded.feature_dim == 128
+    agree, per_class = class_agreement(path, digits.val_x, digits.val_y)
+    assert agree == pytest.approx(acc, abs=1e-6) and len(per_class) == 10
+    wrong, _ = class_agreement(path, digits.val_x, (digits.val_y + 1) % 10)
+    assert wrong < 0.3
+    with pytest.raises(FileNotFoundError, match="train_classifier"):
+        load_classifier(tmp_path / "none.pt")
+
+
+@pytest.mark.slow
+def test_inception_extractor_runs():
+    ext = InceptionFeatures()
+    x = torch.rand(3, 1, 32, 32) * 2 - 1
+    f = ext(x)
+    assert f.shape == (3, 2048) and torch.isfinite(f).all() and f.abs().sum() > 0
+
+
+TINY_CONFIG = """
+seed_everything: 0
+trainer:
+  default_root_dir: {root}
+  max_steps: 30
+  accelerator: cpu
+  devices: 1
+  enable_progress_bar: false
+  limit_val_batches: 1
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+      init_args:
+        decay: 0.9
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: {root}/checkpoints
+        save_last: true
+    - class_path: tasks.image.callbacks.SampleGridCallback
+      init_args:
+        guidance: [1.0, 2.0]
+        every_n_steps: 0
+        steps: 2
+model:
+  class_path: {model}
+  init_args:
+    net:
+      class_path: gf.nets.ADMUNet
+      init_args: {{image_size: 8, in_channels: 1, model_channels: 16, num_res_blocks: 1, channel_mult: [1, 2],
+                  attention_resolutions: [4], num_head_channels: 16, dropout: 0.0, num_classes: 10}}
+    optimizer:
+      class_path: torch.optim.Adam
+      init_args: {{lr: 0.001}}
+    data_shape: [1, 8, 8]
+data:
+  class_path: datamodules.images.DigitsDataModule
+  init_args: {{batch_size: 32}}
+"""
+
+
+def test_evaluate_image_end_to_end(tmp_path, digits):
+    model, _ = train_classifier(digits.train_x, digits.train_y, digits.val_x, digits.val_y, 10, epochs=2,
+                                log=lambda *_: None)
+    clf = save_classifier(model, tmp_path / "clf.pt", dataset="digits")
+    ckpts = []
+    for name, cls in [("fm", "gf.module.GuidedFlowModule"), ("dd", "gf.diffusion.DiffusionModule")]:
+        cfg = tmp_path / f"{name}.yaml"
+        cfg.write_text(TINY_CONFIG.format(root=tmp_path / name, model=cls))
+        gf("fit", "-c", cfg, cwd=tmp_path)
+        assert (tmp_path / name / "samples" / "final.png").is_file()  # the grid written when fit ends
+        ckpts.append(str(tmp_path / name / "checkpoints"))
+    out = tmp_path / "eval"
+    gf("evaluate", "--task", "image", "--ckpt", ",".join(ckpts), "--guidance", "1,2", "--nfe", "2,4",
+       "--solver", "midpoint,ddim", "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf,
+       "--ref-num", 100, "--ref-cache", tmp_path / "refs", "--out", out, cwd=tmp_path)
+    rows = json.loads(out.with_name("eval.json").read_text())
+    cells = sorted((r["method"], r["solver"], r["nfe"], r["guidance"]) for r in rows)
+    assert cells == sorted([(m, s, n, w) for m, s in [("FM-OT", "midpoint"), ("DDPM", "midpoint"), ("DDPM", "ddim")]
+                            for n in (2, 4) for w in (1.0, 2.0)])
+    for r in rows:
+        assert r["fd"] >= 0 and 0 <= r["agreement"] <= 1 and r["num_samples"] == 20
+        assert r["fd_extractor"] == "classifier:clf.pt" and r["reference"].startswith("sklearn_digits8-train[:100]")
+        assert r["steps"] == (r["nfe"] // 2 if r["solver"] == "midpoint" else r["nfe"])
+    assert (tmp_path / "eval_fd_vs_w.png").is_file() and (tmp_path / "eval_pareto.png").is_file()
+    assert list((tmp_path / "refs").glob("sklearn_digits8-train_classifier-clf.pt_n100_*.npz"))
+
+
+def test_evaluate_rejects_bad_metric(tmp_path):
+    proc = gf("evaluate", "--task", "image", "--ckpt", "x", "--steps", "2", "--metrics", "fid,is", cwd=tmp_path,
+              check=False)
+    assert proc.returncode != 0 and "'is'" in proc.stderr
+
+
+def test_imagenet_configs_print(tmp_path):
+    for name in ("imagenet64_fmot", "imagenet64_fmcs", "imagenet64_ddpm"):
+        proc = gf("fit", "-c", ROOT / "configs" / f"{name}.yaml", "--print_config", cwd=tmp_path)
+        assert "model_channels: 196" in proc.stdout and "p_uncond: 0.2" in proc.stdout and "lr: 0.0001" in proc.stdout
