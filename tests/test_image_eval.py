@@ -114,6 +114,9 @@ trainer:
         guidance: [1.0, 2.0]
         every_n_steps: 0
         steps: 2
+        fd_classifier: {clf}
+        fd_samples: 20
+        fd_ref_num: 100
 model:
   class_path: {model}
   init_args:
@@ -138,13 +141,15 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
     ckpts = []
     for name, cls in [("fm", "gf.module.GuidedFlowModule"), ("dd", "gf.diffusion.DiffusionModule")]:
         cfg = tmp_path / f"{name}.yaml"
-        cfg.write_text(TINY_CONFIG.format(root=tmp_path / name, model=cls))
+        cfg.write_text(TINY_CONFIG.format(root=tmp_path / name, model=cls, clf=clf))
         gf("fit", "-c", cfg, cwd=tmp_path)
         assert (tmp_path / name / "samples" / "final.png").is_file()  # the grid written when fit ends
+        assert list((tmp_path / name / "fid_refs").glob("*.npz"))  # the in-fit domain FD ran
         ckpts.append(str(tmp_path / name / "checkpoints"))
     out = tmp_path / "eval"
+    ckpts[1] += "@midpoint+ddim"  # the diffusion checkpoint gets its own solvers
     gf("evaluate", "--task", "image", "--ckpt", ",".join(ckpts), "--guidance", "1,2", "--nfe", "2,4",
-       "--solver", "midpoint,ddim", "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf,
+       "--solver", "midpoint", "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf,
        "--ref-num", 100, "--ref-cache", tmp_path / "refs", "--out", out, cwd=tmp_path)
     rows = json.loads(out.with_name("eval.json").read_text())
     cells = sorted((r["method"], r["solver"], r["nfe"], r["guidance"]) for r in rows)
@@ -168,3 +173,15 @@ def test_imagenet_configs_print(tmp_path):
     for name in ("imagenet64_fmot", "imagenet64_fmcs", "imagenet64_ddpm"):
         proc = gf("fit", "-c", ROOT / "configs" / f"{name}.yaml", "--print_config", cwd=tmp_path)
         assert "model_channels: 196" in proc.stdout and "p_uncond: 0.2" in proc.stdout and "lr: 0.0001" in proc.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["imagenet64_fmot", "imagenet64_fmcs", "imagenet64_ddpm"])
+def test_imagenet_config_trains_two_steps_on_real_shape(tmp_path, name):
+    """The full-size network and optimizer of each ImageNet-64 config, on random tensors of the real shape."""
+    gf("fit", "-c", ROOT / "configs" / f"{name}.yaml", "--data", "datamodules.images.RandomImageDataModule",
+       "--data.init_args.image_size", 64, "--data.init_args.num_images", 8, "--data.init_args.batch_size", 2,
+       "--trainer.max_steps", 2, "--trainer.accelerator", "cpu", "--trainer.devices", 1, "--trainer.strategy", "auto",
+       "--trainer.precision", "32-true", "--trainer.limit_val_batches", 0, "--trainer.logger", "false",
+       "--trainer.callbacks", '[{"class_path": "lightning.pytorch.callbacks.EMAWeightAveraging"}]',
+       "--trainer.default_root_dir", tmp_path / "run", cwd=tmp_path)

@@ -34,16 +34,20 @@ class SampleGridCallback(Callback):
     guidance weight with the EMA weights and log the grid (rows = classes, columns = weights) to TensorBoard
     and to ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
 
-    Optionally also logs a domain Frechet distance (``fd_classifier``: a classifier checkpoint from
-    ``tools/train_classifier.py``) on ``fd_samples`` samples per weight, against the training images.
+    Optionally also logs Frechet distances on ``fd_samples`` samples per weight against ``fd_ref_num``
+    training images (in-memory DataModules): the domain FD in a real-data classifier's features
+    (``fd_classifier``, from ``tools/train_classifier.py``) and/or Inception FID (``fid: true``; about 3 minutes
+    per 1,000 images on 2 CPU cores). Reference statistics are cached in ``{default_root_dir}/fid_refs``.
     """
 
     def __init__(self, guidance: Sequence[float] = (1.0, 2.0, 3.0), every_n_steps: int = 1000, steps: int = 20,
                  solver: str = "midpoint", num_classes: int = 10, seed: int = 0, fd_classifier: str | None = None,
-                 fd_samples: int = 200) -> None:
+                 fid: bool = False, fd_samples: int = 200, fd_ref_num: int = 1000) -> None:
         super().__init__()
         self.guidance, self.every_n_steps, self.steps, self.solver = list(guidance), every_n_steps, steps, solver
-        self.num_classes, self.seed, self.fd_classifier, self.fd_samples = num_classes, seed, fd_classifier, fd_samples
+        self.num_classes, self.seed, self.fd_classifier, self.fid = num_classes, seed, fd_classifier, fid
+        self.fd_samples, self.fd_ref_num = fd_samples, fd_ref_num
+        self._extractors = None
 
     def _log(self, trainer, pl_module, tag: str) -> None:
         module = averaged_module(trainer, pl_module)
@@ -60,20 +64,31 @@ class SampleGridCallback(Callback):
                 if isinstance(logger, TensorBoardLogger):
                     logger.experiment.add_image("samples/guidance_" + "_".join(f"{w:g}" for w in self.guidance),
                                                 grid, global_step=trainer.global_step)
-        if self.fd_classifier:
-            self._log_fd(trainer, pl_module, module)
+        if self.fd_classifier or self.fid:
+            self._log_fd(trainer, module)
         module.train(was_training)
 
-    def _log_fd(self, trainer, pl_module, module) -> None:
-        from tasks.image.metrics import domain_fd_for_samples
+    def _log_fd(self, trainer, module) -> None:
+        from tasks.image.metrics import ClassifierFeatures, InceptionFeatures, frechet_distance, reference_stats
 
         dm = trainer.datamodule
+        if self._extractors is None:
+            self._extractors = {}
+            if self.fd_classifier:
+                self._extractors["fd_domain"] = ClassifierFeatures(self.fd_classifier)
+            if self.fid:
+                self._extractors["fid"] = InceptionFeatures()
+            real = dm.train_x[: self.fd_ref_num]
+            name = getattr(dm, "dataset_name", type(dm).__name__) + "-train"
+            cache = Path(trainer.default_root_dir) / "fid_refs"
+            self._refs = {k: reference_stats(e, real, name, cache)[:3] for k, e in self._extractors.items()}
         cond = torch.arange(self.fd_samples) % self.num_classes
         res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed + 7)
-        for i, w in enumerate(res.guidance):
-            fd = domain_fd_for_samples(self.fd_classifier, res.samples[i], dm.train_x[: 2000])
-            for logger in trainer.loggers:
-                logger.log_metrics({f"fd_domain/w{w:g}": fd}, step=trainer.global_step)
+        for key, ext in self._extractors.items():
+            for i, w in enumerate(res.guidance):
+                value = frechet_distance(ext, self._refs[key], res.samples[i])
+                for logger in trainer.loggers:
+                    logger.log_metrics({f"{key}/w{w:g}_nfe{res.nfe[i]:g}": value}, step=trainer.global_step)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step

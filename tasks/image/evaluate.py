@@ -95,7 +95,8 @@ class ImageTask(Task):
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--ckpt", required=True,
-                            help="checkpoint(s) or run checkpoint folder(s), comma-separated (one per method)")
+                            help="checkpoint(s) or run checkpoint folder(s), comma-separated (one per method); "
+                                 "PATH@ddim+ddpm gives that checkpoint its own solvers")
         parser.add_argument("--guidance", type=float_list, default=[1.0, 1.5, 2.0, 3.0])
         parser.add_argument("--steps", type=int_list, default=None, help="solver steps (or give --nfe)")
         parser.add_argument("--nfe", type=int_list, default=None, help="NFE budgets; steps = NFE / solver stages")
@@ -128,8 +129,10 @@ class ImageTask(Task):
         if "fd" in metrics:
             extractors["fd"] = ClassifierFeatures(args.classifier)
         rows: list[dict] = []
-        for ckpt in [resolve_checkpoint(c) for c in args.ckpt.split(",") if c.strip()]:
-            rows += self._evaluate_checkpoint(ckpt, solvers, metrics, extractors, args)
+        for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
+            path, _, own = item.partition("@")
+            ckpt_solvers = [s for s in own.split("+") if s] if own else solvers
+            rows += self._evaluate_checkpoint(resolve_checkpoint(path), ckpt_solvers, metrics, extractors, args)
         rank, _ = _distributed()
         if rank == 0 and rows:
             write_table(rows, args.out)

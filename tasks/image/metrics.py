@@ -136,10 +136,3 @@ def class_agreement(classifier_path: str | Path, images: Tensor, labels: Tensor,
     per_class = [float(correct[labels == k].mean()) if (labels == k).any() else float("nan")
                  for k in range(clf.num_classes)]
     return float(correct.mean()), per_class
-
-
-def domain_fd_for_samples(classifier_path: str | Path, fake: Tensor, real: Tensor) -> float:
-    """Domain FD of ``fake`` against ``real`` images (no caching; for monitoring during fit)."""
-    ext = ClassifierFeatures(classifier_path)
-    mu, sigma = feature_stats(ext, real)
-    return frechet_distance(ext, (mu, sigma, real.shape[0]), fake)
