@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -136,7 +137,23 @@ USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...
   gf fit --help, gf sample --help, gf evaluate --task NAME --help for the options."""
 
 
+def _set_threads() -> None:
+    """``GF_NUM_THREADS`` sets torch's intra-op threads of this process (and of DDP ranks, which inherit it).
+
+    On a small CPU machine two busy processes with 2 threads each run slower than with 1 thread each.
+    """
+    value = os.environ.get("GF_NUM_THREADS")
+    if value:
+        import torch
+
+        try:
+            torch.set_num_threads(int(value))
+        except ValueError:
+            sys.exit(f"gf: GF_NUM_THREADS must be a positive integer, got {value!r}")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
+    _set_threads()
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help"):
         from gf.tasks import known_tasks

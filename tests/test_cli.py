@@ -13,8 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "toy2d.yaml"
 
 
-def gf(*args, cwd, check=True):
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+def gf(*args, cwd, check=True, env=None):
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", **(env or {})}
     proc = subprocess.run([sys.executable, "-m", "gf.cli", *map(str, args)], cwd=cwd, capture_output=True,
                           text=True, env=env, timeout=600)
     if check and proc.returncode != 0:
@@ -119,3 +119,9 @@ def test_ddpm_config_trains_and_samples(tmp_path):
                   "--steps", steps, "--out", out, cwd=tmp_path)
         assert json.loads(proc.stdout.strip().splitlines()[-1])["nfe"] == [nfe, nfe]
         assert torch.isfinite(torch.load(out, weights_only=False)["samples"]).all()
+
+
+def test_thread_setting_is_validated(tmp_path):
+    proc = gf("--help", cwd=tmp_path, check=False, env={"GF_NUM_THREADS": "two"})
+    assert proc.returncode != 0 and "GF_NUM_THREADS" in proc.stderr
+    assert gf("--help", cwd=tmp_path, env={"GF_NUM_THREADS": "1"}).returncode == 0
