@@ -63,6 +63,7 @@ model:
     data_shape: [3, 64, 64]
     sample_steps: 10
     sample_solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
+    clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
 data:
   class_path: datamodules.imagenet64.ImageNet64DataModule
   init_args:

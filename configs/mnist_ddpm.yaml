@@ -24,6 +24,9 @@ trainer:
     - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
       init_args:
         decay: 0.998
+        # Start averaging at step 500: an EMA that includes the zero-initialised output layer shrinks eps by
+        # ~decay^N (5% after 1,500 steps), and x1 = (x - sigma eps) / alpha amplifies that by 1/alpha_0 ~ 150.
+        update_starting_at_step: 500
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: ${....default_root_dir}/checkpoints
@@ -61,6 +64,7 @@ model:
     data_shape: [1, 32, 32]
     sample_steps: 20
     sample_solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
+    clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
 data:
   class_path: datamodules.images.MNISTDataModule
   init_args:

@@ -161,6 +161,15 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
         assert r["steps"] == (r["nfe"] // 2 if r["solver"] == "midpoint" else r["nfe"])
     assert (tmp_path / "eval_fd_vs_w.png").is_file() and (tmp_path / "eval_pareto.png").is_file()
     assert list((tmp_path / "refs").glob("sklearn_digits8-train_classifier-clf.pt_n100_*.npz"))
+    # --resume keeps computed cells and adds only the missing ones (here: guidance 3)
+    gf("evaluate", "--task", "image", "--ckpt", ckpts[0], "--guidance", "1,2,3", "--nfe", "2,4", "--solver",
+       "midpoint", "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf, "--ref-num", 100,
+       "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
+    again = json.loads(out.with_name("eval.json").read_text())
+    assert len(again) == len(rows) + 2
+    old = {(r["checkpoint"], r["solver"], r["steps"], r["guidance"]): r["fd"] for r in rows}
+    assert all(old[(r["checkpoint"], r["solver"], r["steps"], r["guidance"])] == r["fd"] for r in again
+               if (r["checkpoint"], r["solver"], r["steps"], r["guidance"]) in old)
 
 
 def test_evaluate_rejects_bad_metric(tmp_path):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import math
 from pathlib import Path
 
@@ -114,6 +115,8 @@ class ImageTask(Task):
         parser.add_argument("--batch-size", type=int, default=250)
         parser.add_argument("--device", default=None)
         parser.add_argument("--out", default="results/image_eval", help="output prefix")
+        parser.add_argument("--resume", action="store_true",
+                            help="keep the rows already in {out}.json and only compute the missing cells")
 
     def run(self, args: argparse.Namespace) -> list[dict]:
         metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
@@ -128,11 +131,17 @@ class ImageTask(Task):
             extractors["fid"] = InceptionFeatures(args.inception)
         if "fd" in metrics:
             extractors["fd"] = ClassifierFeatures(args.classifier)
+        self.done = {}
+        previous = Path(str(args.out) + ".json")
+        if args.resume and previous.is_file():
+            self.done = {self._key(r): r for r in json.loads(previous.read_text())}
         rows: list[dict] = []
         for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
             path, _, own = item.partition("@")
             ckpt_solvers = [s for s in own.split("+") if s] if own else solvers
             rows += self._evaluate_checkpoint(resolve_checkpoint(path), ckpt_solvers, metrics, extractors, args)
+        keys = {self._key(r) for r in rows}
+        rows = [r for k, r in self.done.items() if k not in keys] + rows
         rank, _ = _distributed()
         if rank == 0 and rows:
             write_table(rows, args.out)
@@ -140,6 +149,17 @@ class ImageTask(Task):
             cols = ["method", "solver", "steps", "nfe", "guidance"] + [m for m in METRICS if m in metrics]
             print(format_table(rows, cols))
         return rows
+
+    @staticmethod
+    def _key(row: dict) -> tuple:
+        return (row["checkpoint"], row["solver"], row["steps"], row["guidance"], row["num_samples"], row["seed"])
+
+    def _cached(self, ckpt, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
+        """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
+        found = [self.done.get((str(ckpt), solver, steps, float(w), n, seed)) for w in guidance]
+        if all(r is not None and all(m in r for m in metrics) for r in found):
+            return found
+        return None
 
     def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> list[dict]:
         module = load_module(ckpt, device=args.device)
@@ -158,6 +178,10 @@ class ImageTask(Task):
                 continue
             budgets = args.steps if args.steps is not None else [max(1, n // stages_of(solver)) for n in args.nfe]
             for steps in budgets:
+                cached = self._cached(ckpt, solver, steps, args.guidance, int(labels.numel()), args.seed, metrics)
+                if cached is not None:
+                    rows += cached
+                    continue
                 res = generate(module, args.guidance, labels, steps, solver, args.seed, args.batch_size)
                 for i, w in enumerate(res.guidance):
                     row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
