@@ -135,13 +135,12 @@ class ImageTask(Task):
         previous = Path(str(args.out) + ".json")
         if args.resume and previous.is_file():
             self.done = {self._key(r): r for r in json.loads(previous.read_text())}
-        rows: list[dict] = []
+        self.rows: list[dict] = []
         for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
             path, _, own = item.partition("@")
             ckpt_solvers = [s for s in own.split("+") if s] if own else solvers
-            rows += self._evaluate_checkpoint(resolve_checkpoint(path), ckpt_solvers, metrics, extractors, args)
-        keys = {self._key(r) for r in rows}
-        rows = [r for k, r in self.done.items() if k not in keys] + rows
+            self._evaluate_checkpoint(resolve_checkpoint(path), ckpt_solvers, metrics, extractors, args)
+        rows = self._all_rows()
         rank, _ = _distributed()
         if rank == 0 and rows:
             write_table(rows, args.out)
@@ -149,6 +148,15 @@ class ImageTask(Task):
             cols = ["method", "solver", "steps", "nfe", "guidance"] + [m for m in METRICS if m in metrics]
             print(format_table(rows, cols))
         return rows
+
+    def _all_rows(self) -> list[dict]:
+        keys = {self._key(r) for r in self.rows}
+        return [r for k, r in self.done.items() if k not in keys] + self.rows
+
+    def _checkpoint_table(self, args) -> None:
+        """Write the table after every cell, so an interrupted sweep can ``--resume``."""
+        if _distributed()[0] == 0:
+            write_table(self._all_rows(), args.out)
 
     @staticmethod
     def _key(row: dict) -> tuple:
@@ -161,7 +169,7 @@ class ImageTask(Task):
             return found
         return None
 
-    def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> list[dict]:
+    def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> None:
         module = load_module(ckpt, device=args.device)
         method = method_name(module)
         dm = load_datamodule(ckpt)
@@ -171,7 +179,7 @@ class ImageTask(Task):
         refs = {name: reference_stats(ext, real, dataset, args.ref_cache) for name, ext in extractors.items()}
         num_classes = dm.num_classes
         labels = torch.arange(args.num_samples) % num_classes
-        rows = []
+        rows = self.rows
         for solver in solvers:
             if solver in DIFFUSION_SAMPLERS and not isinstance(module, DiffusionModule):
                 print(f"skipping solver {solver!r} for {ckpt} ({method}: ddpm/ddim apply to diffusion checkpoints)")
@@ -199,7 +207,7 @@ class ImageTask(Task):
                     rows.append(row)
                     print(format_table([row], ["method", "solver", "steps", "nfe", "guidance"]
                                        + [m for m in METRICS if m in row]), flush=True)
-        return rows
+                self._checkpoint_table(args)
 
 
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
