@@ -38,7 +38,7 @@ trainer:
         guidance: [1.0, 2.0, 3.0]
         every_n_steps: 500
         steps: 20
-        solver: midpoint
+        solver: ddim  # the VP probability-flow ODE is stiff near t = 0 on a uniform grid; DDIM steps it exactly
         num_classes: ${.....model.init_args.net.init_args.num_classes}
 model:
   class_path: gf.diffusion.DiffusionModule

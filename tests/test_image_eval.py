@@ -194,3 +194,37 @@ def test_imagenet_config_trains_two_steps_on_real_shape(tmp_path, name):
        "--trainer.precision", "32-true", "--trainer.limit_val_batches", 0, "--trainer.logger", "false",
        "--trainer.callbacks", '[{"class_path": "lightning.pytorch.callbacks.EMAWeightAveraging"}]',
        "--trainer.default_root_dir", tmp_path / "run", cwd=tmp_path)
+
+
+def _rank_generate(rank, world, port, out):
+    import torch.distributed as dist
+
+    from gf.module import GuidedFlowModule
+    from tasks.image.evaluate import generate
+    from tests.test_unet import tiny
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    torch.manual_seed(0)
+    module = GuidedFlowModule(tiny(), data_shape=[1, 16, 16]).eval()
+    labels = torch.arange(10) % 10
+    res = generate(module, [1.0, 2.0], labels, steps=2, solver="euler", seed=0, batch_size=4)
+    if rank == 0:
+        torch.save({"samples": res.samples, "cond": res.cond, "nfe": res.nfe}, out)
+    dist.destroy_process_group()
+
+
+def test_generate_splits_across_ranks_and_gathers(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "gathered.pt"
+    mp.spawn(_rank_generate, args=(2, port, str(out)), nprocs=2, join=True)
+    got = torch.load(out)
+    assert got["samples"].shape == (2, 10, 1, 16, 16) and got["nfe"] == [2, 2]
+    assert torch.equal(got["cond"], torch.arange(10))
+    assert torch.isfinite(got["samples"]).all()  # every slot (initialised to NaN) was filled by some rank

@@ -82,7 +82,7 @@ def generate(module, guidance, labels, steps, solver, seed, batch_size):
         return res
     gathered = [None] * world
     dist.all_gather_object(gathered, (idx, res.samples, res.nfe))
-    samples = torch.empty((len(guidance), labels.shape[0], *res.samples.shape[2:]))
+    samples = torch.full((len(guidance), labels.shape[0], *res.samples.shape[2:]), float("nan"))
     for i, s, _ in gathered:
         samples[:, i] = s
     res.samples, res.cond = samples, labels
