@@ -70,13 +70,7 @@ class InMemoryImageDataModule(LightningDataModule):
         n_val = self.num_val
         self.train_x, self.train_y = x[n_val:], labels[n_val:]
         self.val_x, self.val_y = x[:n_val], labels[:n_val]
-        self.train_uint8 = images[n_val:]
         self._loaded = True
-
-    @property
-    def image_shape(self) -> tuple[int, int, int]:
-        self.setup()
-        return tuple(self.train_x.shape[1:])
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(FlipDataset(self.train_x, self.train_y, self.flip), batch_size=self.batch_size,
