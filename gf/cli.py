@@ -24,8 +24,9 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
 
 from gf.module import GuidedFlowModule
+from gf.parsing import guidance_list, int_list
 
-__all__ = ["GFCLI", "main", "sample_main", "evaluate_main", "float_list", "int_list"]
+__all__ = ["GFCLI", "main", "sample_main", "evaluate_main"]
 
 
 class GFCLI(LightningCLI):
@@ -47,25 +48,12 @@ class GFCLI(LightningCLI):
         )
 
 
-def float_list(text: str) -> list[float]:
-    try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-
-
-def int_list(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
-
 def sample_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gf sample", description="Sample a checkpoint at several guidance weights.")
     p.add_argument("--ckpt", required=True, help="checkpoint written by gf fit, or its directory (newest last*.ckpt)")
-    p.add_argument("--guidance", type=float_list, default=[1.0, 2.0, 3.0, 4.0],
-                   help="comma-separated guidance weights w (w=1: unguided; default 1,2,3,4)")
+    p.add_argument("--guidance", type=guidance_list, default=[1.0, 2.0, 3.0, 4.0],
+                   help="comma-separated guidance weights w (w=1: unguided; default 1,2,3,4) or schedules "
+                        "(interval:W:T_LO:T_HI guides only for t in [T_LO, T_HI]; linear:W0:W1 ramps; see gf.schedules)")
     p.add_argument("--steps", type=int, default=None, help="solver steps (default: the module's sample_steps)")
     p.add_argument("--solver", default=None, help="euler|midpoint|heun|rk4|dopri5|... (diffusion: also ddpm|ddim)")
     p.add_argument("--num-samples", type=int, default=1000, help="samples per condition value (default 1000)")
@@ -96,7 +84,7 @@ def sample_main(argv: Sequence[str]) -> dict:
     cond = torch.tensor(labels).repeat_interleave(args.num_samples) if labels is not None else None
     result = sample_sweep(
         module, args.guidance, cond, num_samples=args.num_samples, steps=args.steps, solver=args.solver,
-        seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size,
+        seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size, progress="gf sample",
     )
     result.meta["checkpoint"] = str(ckpt)
     out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + "_samples.pt")

@@ -1,8 +1,13 @@
 """The paper's diffusion baseline: DDPM with classifier-free guidance, behind the ``GuidedFlowModule`` interface.
 
-Training is noise prediction (the paper's image appendix)::
+Training is noise prediction (``prediction="epsilon"``, the paper's image appendix and the default)::
 
     loss = mean || eps_theta(t, x_t, (1 - b) y + b null) - x0 ||^2,   x_t = alpha_t x1 + sigma_t x0,
+
+or v-prediction (``prediction="v"``, Salimans & Ho 2022; diffusers' ``prediction_type="v_prediction"``),
+which regresses ``v = alpha_t x0 - sigma_t x1`` (:meth:`gf.paths.AffineGaussianPath.v_target`) with the same
+loss form. Both parametrise the same sampler; they differ in how a network error reaches ``x1_hat``:
+``sigma/alpha`` times an eps error (about 150 at VP's ``t = 0``), at most once a v error.
 
 with ``t ~ U[0, 1]`` and, by default, the VP scheduler (:class:`gf.paths.VPScheduler`) in flow time
 (``t = 0`` noise, ``t = 1`` data). Guidance combines noise predictions with the same convention
@@ -17,7 +22,9 @@ Samplers (``solver=``), on a grid ``0 = t_0 < ... < t_K = 1`` of ``K = steps`` s
 * any :data:`gf.solvers.METHODS` name: the probability-flow ODE, i.e. the eps prediction turned into a
   velocity with Lemma 1 (:meth:`gf.paths.AffineGaussianPath.epsilon_to_velocity`) and integrated like a flow.
 
-Here ``x1_hat = (x_t - sigma_t eps_hat) / alpha_t``, optionally clipped to ``[-clip_x1, clip_x1]``.
+Here ``x1_hat = (x_t - sigma_t eps_hat) / alpha_t`` (v: ``(alpha_t x_t - sigma_t v_hat) / (alpha_t^2 +
+sigma_t^2)``), optionally clipped to ``[-clip_x1, clip_x1]``. Guidance is linear in the network output and
+the conversions are linear in it too, so guiding eps or v gives the same field.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from gf.solvers import METHODS, Known, ODESolution
 __all__ = ["DiffusionModule", "DIFFUSION_SAMPLERS"]
 
 DIFFUSION_SAMPLERS = ("ddpm", "ddim")
+PREDICTIONS = ("epsilon", "v")
 
 
 class DiffusionModule(GuidedFlowModule):
@@ -46,6 +54,7 @@ class DiffusionModule(GuidedFlowModule):
         clip_x1: clip the predicted data ``x1_hat`` to ``[-clip_x1, clip_x1]`` in ``ddpm``/``ddim`` (``None``: off).
         ode_t_max: the probability-flow ODE evaluates VP coefficients at ``min(t, ode_t_max)``, since
             ``d_sigma_t`` diverges at ``t = 1``.
+        prediction: what the network predicts: ``"epsilon"`` (the noise ``x0``; the paper's setting) or ``"v"``.
     """
 
     def __init__(
@@ -56,12 +65,13 @@ class DiffusionModule(GuidedFlowModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float = 1.0,
+        sample_guidance: float | str = 1.0,
         sample_steps: int = 50,
         sample_solver: str = "ddpm",
         temperature: float = 1.0,
         clip_x1: float | None = None,
         ode_t_max: float = 1.0 - 1e-4,
+        prediction: str = "epsilon",
     ) -> None:
         super().__init__(
             net=net,
@@ -83,24 +93,41 @@ class DiffusionModule(GuidedFlowModule):
             )
         if sample_solver not in DIFFUSION_SAMPLERS + METHODS:
             raise ValueError(f"unknown sample_solver {sample_solver!r}; choose one of {DIFFUSION_SAMPLERS + METHODS}")
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"unknown prediction {prediction!r}; choose one of {PREDICTIONS}")
         self.temperature, self.clip_x1, self.ode_t_max = float(temperature), clip_x1, float(ode_t_max)
+        self.prediction = prediction
 
     def regression_loss(self, pred: Tensor, ps) -> Tensor:
-        """Noise regression ``||eps_theta - x0||^2``."""
-        return torch.mean((pred - ps.x0) ** 2)
+        """Noise regression ``||eps_theta - x0||^2``, or ``||v_theta - v||^2`` for v-prediction."""
+        target = ps.x0 if self.prediction == "epsilon" else self.path.v_target(ps.x0, ps.x1, ps.t)
+        return torch.mean((pred - target) ** 2)
+
+    def guided_prediction(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
+        """``(1 - w) f(x) + w f(x | y)`` of the network output ``f`` (eps or v) in one batched forward."""
+        return guided_velocity(self.net, t, x, cond, guidance)
 
     def guided_epsilon(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
-        """``(1 - w) eps(x) + w eps(x | y)`` in one batched forward."""
-        return guided_velocity(self.net, t, x, cond, guidance)
+        """The guided noise prediction ``(1 - w) eps(x) + w eps(x | y)``."""
+        out = self.guided_prediction(t, x, cond, guidance)
+        return out if self.prediction == "epsilon" else self.path.v_to_epsilon(out, x, t)
+
+    def _eps_and_x1(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> tuple[Tensor, Tensor]:
+        """The guided ``(eps_hat, x1_hat)``; ``x1_hat`` clipped (and ``eps_hat`` made consistent) with ``clip_x1``."""
+        out = self.guided_prediction(t, x, cond, guidance)
+        if self.prediction == "epsilon":
+            eps, x1 = out, self.path.epsilon_to_x1(out, x, t)
+        else:
+            eps, x1 = self.path.v_to_epsilon(out, x, t), self.path.v_to_x1(out, x, t)
+        if self.clip_x1 is not None:
+            x1 = x1.clamp(-self.clip_x1, self.clip_x1)
+            eps = self.path.x1_to_epsilon(x1, x, t)
+        return eps, x1
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
         """Probability-flow velocity of the guided noise prediction (Lemma 1, linear in ``eps``)."""
         eps = self.guided_epsilon(t, x, cond, guidance)
         return self.path.epsilon_to_velocity(eps, x, torch.clamp(torch.as_tensor(t), max=self.ode_t_max))
-
-    def _x1_hat(self, x: Tensor, eps: Tensor, t: Tensor) -> Tensor:
-        x1 = self.path.epsilon_to_x1(eps, x, t)
-        return x1.clamp(-self.clip_x1, self.clip_x1) if self.clip_x1 is not None else x1
 
     def _integrate(self, x0, cond, guidance, *, steps, solver, generator, **ode) -> ODESolution:
         if solver not in DIFFUSION_SAMPLERS:
@@ -127,10 +154,8 @@ class DiffusionModule(GuidedFlowModule):
         for i in range(steps):
             t, s = grid[i], grid[i + 1]
             ct, cs = self.scheduler(t), self.scheduler(s)
-            eps = self.guided_epsilon(t, x, cond, guidance)
-            x1 = self._x1_hat(x, eps, t)
+            eps, x1 = self._eps_and_x1(t, x, cond, guidance)
             if solver == "ddim":
-                eps = (x - ct.alpha_t * x1) / ct.sigma_t  # consistent with a clipped x1
                 x = cs.alpha_t * x1 + cs.sigma_t * eps
             else:
                 a_ts = ct.alpha_t / cs.alpha_t

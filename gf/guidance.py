@@ -33,6 +33,8 @@ from typing import Any, Callable
 import torch
 from torch import Tensor, nn
 
+from gf.schedules import GuidanceSchedule, weight_at
+
 __all__ = [
     "sample_null_mask",
     "accepts_null_mask",
@@ -149,14 +151,16 @@ def _as_weight(guidance: float | Tensor, like: Tensor) -> Tensor | float:
 
 
 def guided_velocity(
-    net: Callable[..., Tensor], t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor = 1.0
+    net: Callable[..., Tensor], t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor | GuidanceSchedule = 1.0
 ) -> Tensor:
     """The guided field ``(1 - w) u(t, x, null) + w u(t, x, cond)`` with ``w = guidance`` (``w = 1``: unguided).
 
-    ``t`` is a scalar or ``(B,)`` tensor; ``guidance`` a float or a per-sample ``(B,)`` tensor. With a scalar
-    ``w = 1`` only the conditional field is evaluated, with ``w = 0`` (or ``cond=None``) only the null one;
-    otherwise both come from a single forward pass on ``2B`` stacked samples.
+    ``t`` is a scalar or ``(B,)`` tensor; ``guidance`` a float, a per-sample ``(B,)`` tensor or a
+    :class:`gf.schedules.GuidanceSchedule` ``w(t)``, evaluated at ``t``. With a scalar ``w = 1`` only the
+    conditional field is evaluated, with ``w = 0`` (or ``cond=None``) only the null one; otherwise both come
+    from a single forward pass on ``2B`` stacked samples.
     """
+    guidance = weight_at(guidance, t)
     scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
     if cond is None or (scalar_w and float(guidance) == 0.0):
         return net(t, x, None)

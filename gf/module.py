@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
+from gf.schedules import GuidanceSchedule, parse_guidance
 from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, odeint
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
@@ -124,7 +125,8 @@ class GuidedFlowModule(LightningModule):
         optimizer: optimizer factory (default ``Adam(lr=1e-4)``, the paper's ImageNet setting).
         lr_scheduler: optional LR-scheduler factory (the paper uses a constant rate).
         data_shape: shape of one sample; inferred from the first training batch when not given.
-        sample_guidance, sample_steps, sample_solver: defaults for :meth:`sample` (and ``predict``).
+        sample_guidance, sample_steps, sample_solver: defaults for :meth:`sample` (and ``predict``);
+            ``sample_guidance`` is a weight or a schedule spec (:func:`gf.schedules.parse_guidance`).
     """
 
     def __init__(
@@ -135,7 +137,7 @@ class GuidedFlowModule(LightningModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float = 1.0,
+        sample_guidance: float | str = 1.0,
         sample_steps: int = 10,
         sample_solver: str = "euler",
     ) -> None:
@@ -150,7 +152,8 @@ class GuidedFlowModule(LightningModule):
         self.optimizer_factory = optimizer
         self.lr_scheduler_factory = lr_scheduler
         self.data_shape = tuple(data_shape) if data_shape is not None else None
-        self.sample_guidance, self.sample_steps, self.sample_solver = float(sample_guidance), sample_steps, sample_solver
+        self.sample_guidance = parse_guidance(sample_guidance)
+        self.sample_steps, self.sample_solver = sample_steps, sample_solver
         self.last_nfe: int | None = None
 
     # --- hyper-parameters: enough to rebuild the module from a checkpoint alone -------------------------------
@@ -302,7 +305,7 @@ class GuidedFlowModule(LightningModule):
     def sample(
         self,
         cond: Any = None,
-        guidance: float | Tensor | None = None,
+        guidance: float | Tensor | str | GuidanceSchedule | None = None,
         steps: int | None = None,
         solver: str | None = None,
         noise_std: float = 1.0,
@@ -319,13 +322,16 @@ class GuidedFlowModule(LightningModule):
     ) -> Tensor | ODESolution:
         """Sample ``x1`` by integrating the guided field from ``x0 ~ N(0, noise_std^2 I)`` (``w = 1``: unguided).
 
+        ``guidance`` is a weight, a per-sample ``(B,)`` tensor, a :class:`gf.schedules.GuidanceSchedule` or a
+        spec string such as ``"interval:2.0:0.2:0.8"`` (:func:`gf.schedules.parse_guidance`).
+
         ``cond`` is a batch of conditions (one sample each) or ``None`` (unconditional, give ``num_samples``).
         ``solver`` is any :data:`gf.solvers.METHODS`; adaptive ones ignore ``steps``; ``t_grid`` replaces the
         uniform grid. ``known`` (a :class:`gf.solvers.Known` or ``(mask, values)``) holds coordinates fixed.
         The NFE used is stored in ``self.last_nfe``; ``return_solution=True`` returns the whole
         :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``).
         """
-        guidance = self.sample_guidance if guidance is None else guidance
+        guidance = self.sample_guidance if guidance is None else parse_guidance(guidance)
         solver = self.sample_solver if solver is None else solver
         steps = self.sample_steps if steps is None else steps
         if x0 is None:

@@ -12,8 +12,8 @@ sample of it is ``x_t = alpha_t x1 + sigma_t x0`` with ``x0 ~ N(0, I)``; its
 conditional velocity is ``dx_t = d_alpha_t x1 + d_sigma_t x0`` (``algo:training``).
 
 :class:`AffineGaussianPath` also converts exactly between the three common
-network parametrisations -- velocity ``u``, noise ``eps`` (= ``x0``) and data
-``x1`` -- and the score, using Lemma 1 (``lem:vf_score``)::
+network parametrisations -- velocity ``u``, noise ``eps`` (= ``x0``), data
+``x1`` and ``v = alpha x0 - sigma x1`` -- and the score, using Lemma 1 (``lem:vf_score``)::
 
     u_t(x) = a_t x + b_t * score_t(x),
     a_t = d_alpha_t / alpha_t,  b_t = (d_alpha_t sigma_t - alpha_t d_sigma_t) sigma_t / alpha_t,
@@ -205,6 +205,26 @@ class AffineGaussianPath:
         """``eps = (x - alpha x1) / sigma``."""
         c = self.coefficients(t, x)
         return (x - c.alpha_t * x1) / c.sigma_t
+
+    def v_target(self, x0: Tensor, x1: Tensor, t: Tensor | float) -> Tensor:
+        """The "v" of v-prediction (Salimans & Ho 2022), in flow time: ``v = alpha x0 - sigma x1``.
+
+        With ``x = alpha x1 + sigma x0`` the pair ``(x, v)`` is a rotation (times ``sqrt(alpha^2 + sigma^2)``)
+        of ``(x1, x0)``, so an error in ``v`` moves ``x1_hat`` by at most ``|delta v| / sqrt(alpha^2 + sigma^2)``,
+        where an error in ``eps`` moves it by ``sigma / alpha |delta eps|`` (about 150 at VP's ``t = 0``).
+        """
+        c = self.coefficients(t, x1)
+        return c.alpha_t * x0 - c.sigma_t * x1
+
+    def v_to_epsilon(self, v: Tensor, x: Tensor, t: Tensor | float) -> Tensor:
+        """``eps = (sigma x + alpha v) / (alpha^2 + sigma^2)``."""
+        c = self.coefficients(t, x)
+        return (c.sigma_t * x + c.alpha_t * v) / (c.alpha_t**2 + c.sigma_t**2)
+
+    def v_to_x1(self, v: Tensor, x: Tensor, t: Tensor | float) -> Tensor:
+        """``x1 = (alpha x - sigma v) / (alpha^2 + sigma^2)``."""
+        c = self.coefficients(t, x)
+        return (c.alpha_t * x - c.sigma_t * v) / (c.alpha_t**2 + c.sigma_t**2)
 
     def velocity_to_score(self, u: Tensor, x: Tensor, t: Tensor | float) -> Tensor:
         """Lemma 1 solved for the score: ``score = (u - a_t x) / b_t``."""

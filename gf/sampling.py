@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -10,8 +11,10 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
 from gf.nets.embeddings import ClassEmbedding
+from gf.schedules import guidance_label, parse_guidance
 
 __all__ = ["resolve_checkpoint", "load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep", "save_samples"]
 
@@ -60,13 +63,15 @@ def class_conditions(module) -> int | None:
 class SweepResult:
     """Samples ``(W, N, *shape)`` for each guidance weight, the conditions ``(N,)`` and the NFE per weight.
 
+    ``guidance[i]`` is the weight as a number, or a schedule's spec string (:mod:`gf.schedules`).
+
     ``nfe[i]`` is the NFE of weight ``i`` per sample: exact for fixed-step solvers; for adaptive ones, whose
     batches can take different numbers of steps, the sample-weighted mean, with every batch's count in
     ``meta["nfe_per_batch"]``.
     """
 
     samples: Tensor
-    guidance: list[float]
+    guidance: list[float | str]
     cond: Tensor | None
     nfe: list[float]
     meta: dict[str, Any] = field(default_factory=dict)
@@ -74,7 +79,7 @@ class SweepResult:
 
 def sample_sweep(
     module,
-    guidance: Sequence[float],
+    guidance: Sequence,
     cond: Tensor | None,
     num_samples: int | None = None,
     steps: int | None = None,
@@ -82,8 +87,12 @@ def sample_sweep(
     seed: int = 0,
     noise_std: float = 1.0,
     batch_size: int = 1024,
+    progress: bool | str = False,
 ) -> SweepResult:
-    """Sample the same noise under each guidance weight (so panels differ only by ``w``), in batches."""
+    """Sample the same noise under each guidance weight or schedule (so panels differ only by ``w``), in batches.
+
+    ``progress`` shows a tqdm bar over weights x batches on stderr (a string is its label).
+    """
     n = cond.shape[0] if cond is not None else num_samples
     if n is None:
         raise ValueError("sample_sweep needs cond or num_samples")
@@ -95,21 +104,27 @@ def sample_sweep(
     g = torch.Generator(device="cpu").manual_seed(seed)
     x0 = noise_std * torch.randn((n, *shape), generator=g, dtype=param.dtype)
     out, nfes, per_batch = [], [], []
+    guidance = [parse_guidance(w) for w in guidance]
+    bar = tqdm(total=len(guidance) * -(-n // batch_size), desc=progress if isinstance(progress, str) else "sampling",
+               unit="batch", disable=not progress, file=sys.stderr, leave=False)
     for w in guidance:
         chunks, counts = [], []
         gen = torch.Generator(device=device).manual_seed(seed + 1)  # for stochastic samplers (DDPM)
         for i in range(0, n, batch_size):
             c = cond[i : i + batch_size].to(device) if cond is not None else None
             sol = module.sample(
-                cond=c, guidance=float(w), steps=steps, solver=solver, x0=x0[i : i + batch_size].to(device),
+                cond=c, guidance=w, steps=steps, solver=solver, x0=x0[i : i + batch_size].to(device),
                 generator=gen, return_solution=True,
             )
             chunks.append(sol.x.cpu())
             counts.append((sol.nfe, sol.x.shape[0]))
+            bar.set_postfix_str(f"w={guidance_label(w)}, NFE {sol.nfe}")
+            bar.update()
         out.append(torch.cat(chunks))
         per_batch.append([c for c, _ in counts])
         nfe_values = {c for c, _ in counts}
         nfes.append(counts[0][0] if len(nfe_values) == 1 else sum(c * k for c, k in counts) / n)
+    bar.close()
     meta = {
         "steps": steps if steps is not None else module.sample_steps,
         "solver": solver if solver is not None else module.sample_solver,
@@ -117,7 +132,7 @@ def sample_sweep(
         "noise_std": noise_std,
         "nfe_per_batch": per_batch,
     }
-    return SweepResult(samples=torch.stack(out), guidance=[float(w) for w in guidance], cond=cond, nfe=nfes, meta=meta)
+    return SweepResult(samples=torch.stack(out), guidance=[guidance_label(w) for w in guidance], cond=cond, nfe=nfes, meta=meta)
 
 
 def save_samples(result: SweepResult, path: str | Path) -> Path:
@@ -126,14 +141,16 @@ def save_samples(result: SweepResult, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "samples": result.samples,
-        "guidance": torch.tensor(result.guidance),
+        # numbers; NaN for a schedule, whose spec is in meta["guidance"]
+        "guidance": torch.tensor([w if isinstance(w, float) else float("nan") for w in result.guidance]),
         "nfe": torch.tensor(result.nfe),
         "cond": result.cond if result.cond is not None else torch.empty(0),
     }
+    meta = {**result.meta, "guidance": list(result.guidance)}
     if path.suffix == ".pt":
-        torch.save({**payload, "meta": result.meta}, path)
+        torch.save({**payload, "meta": meta}, path)
     elif path.suffix == ".npz":
-        np.savez(path, **{k: v.numpy() for k, v in payload.items()}, meta=json.dumps(result.meta))
+        np.savez(path, **{k: v.numpy() for k, v in payload.items()}, meta=json.dumps(meta))
     else:
         raise ValueError(f"samples file must end in .pt or .npz, got {path}")
     return path

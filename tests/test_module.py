@@ -135,6 +135,23 @@ def test_diffusion_module_checks_and_samplers():
     assert torch.equal(m.sample(cond=y, x0=x0, steps=4, generator=g1), m.sample(cond=y, x0=x0, steps=4, generator=g2))
 
 
+def test_diffusion_prediction_targets():
+    with pytest.raises(ValueError, match="prediction"):
+        DiffusionModule(small_net(), prediction="sample")
+    torch.manual_seed(0)
+    x1, y = torch.randn(16, 2), torch.randint(0, 3, (16,))
+    for prediction in ("epsilon", "v"):
+        m = DiffusionModule(small_net(), prediction=prediction)
+        g = torch.Generator().manual_seed(1)
+        t = torch.rand(16, generator=g)
+        x0 = torch.randn(16, 2, generator=g)
+        ps = m.path.sample(x0=x0, x1=x1, t=t)
+        c = m.path.coefficients(t, x1)
+        target = x0 if prediction == "epsilon" else c.alpha_t * x0 - c.sigma_t * x1
+        assert m.regression_loss(target, ps) == 0
+        assert m.regression_loss(target + 1.0, ps) == pytest.approx(1.0)
+
+
 def test_optimizer_factories_are_recorded_when_possible():
     import functools
     import warnings

@@ -98,3 +98,15 @@ def test_float32_endpoints_stay_finite():
     ref = VPScheduler()(t.double())
     assert torch.allclose(c.sigma_t.double(), ref.sigma_t, rtol=1e-3)  # no cancellation in 1 - alpha^2
     assert float(CosineScheduler()(torch.tensor(1.0)).sigma_t) >= 0.0
+
+
+@pytest.mark.parametrize("sched", [CondOTScheduler(), CosineScheduler(), VPScheduler()], ids=["ot", "cosine", "vp"])
+def test_v_parametrisation_round_trip(sched):
+    path = AffineGaussianPath(sched)
+    g = torch.Generator().manual_seed(0)
+    x0, x1 = torch.randn(64, 3, generator=g, dtype=torch.float64), torch.randn(64, 3, generator=g, dtype=torch.float64)
+    t = torch.rand(64, generator=g, dtype=torch.float64) * 0.98 + 0.01
+    ps = path.sample(x0=x0, x1=x1, t=t)
+    v = path.v_target(x0, x1, t)
+    torch.testing.assert_close(path.v_to_epsilon(v, ps.x_t, t), x0)
+    torch.testing.assert_close(path.v_to_x1(v, ps.x_t, t), x1)

@@ -33,11 +33,13 @@ def test_flow_module_sample_with_oracle(sched):
     assert_matches_gaussian(x, mu, sigma)
 
 
+@pytest.mark.parametrize("prediction", ["epsilon", "v"])
 @pytest.mark.parametrize("solver,steps", [("ddim", 200), ("ddpm", 500), ("midpoint", 100)])
-def test_diffusion_samplers_reproduce_gaussian(solver, steps):
+def test_diffusion_samplers_reproduce_gaussian(solver, steps, prediction):
     sched = VPScheduler()
     mu, sigma = reference_gaussian(seed=5)
-    module = DiffusionModule(GaussianOracle(sched, mu, sigma, predict="epsilon"), data_shape=[3]).double()
+    module = DiffusionModule(GaussianOracle(sched, mu, sigma, predict=prediction), data_shape=[3],
+                             prediction=prediction).double()
     x0 = start_noise(sched, mu, sigma, N, seed=6)
     g = torch.Generator().manual_seed(7)
     x = module.sample(x0=x0, cond=None, guidance=0.0, steps=steps, solver=solver, generator=g)

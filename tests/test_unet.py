@@ -50,3 +50,22 @@ def test_bad_shapes_are_named():
         tiny(image_size=18, channel_mult=(1, 2, 2))
     with pytest.raises(ValueError, match=r"\(B, 1, 16, 16\)"):
         tiny()(torch.rand(2), torch.randn(2, 3, 16, 16), torch.tensor([0, 1]))
+
+
+@pytest.mark.parametrize("channels,groups", [(16, 4), (32, 8), (48, 12), (64, 16), (128, 32), (3, 1), (196, 28)])
+def test_norm_groups_keep_several_channels_per_group(channels, groups):
+    assert norm_groups(channels) == groups
+
+
+def test_per_image_offset_survives_the_normalisation():
+    """The DDPM defect of the first MNIST baseline: with one channel per group (16 groups for 16 channels)
+    GroupNorm is InstanceNorm, and a per-image, per-channel constant (the input's DC carried by the skip
+    path) vanishes; with >= 4 channels per group it survives as a difference between the group's channels."""
+    torch.manual_seed(0)
+    h, direction = torch.randn(2, 16, 8, 8), torch.randn(16)[None, :, None, None]
+    for groups, survives in [(16, False), (norm_groups(16), True)]:
+        norm = torch.nn.GroupNorm(groups, 16)
+        change = (norm(h + 0.5 * direction) - norm(h)).abs().max()
+        assert (change > 0.05) == survives, (groups, float(change))
+    net = tiny(model_channels=16)
+    assert all(m.num_channels // m.num_groups >= 4 for m in net.modules() if isinstance(m, torch.nn.GroupNorm))

@@ -1,29 +1,73 @@
 #!/usr/bin/env bash
-# The MNIST-5k results table (issue: image task). Run after training the three configs:
-#   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml; done
-#   bash tools/mnist_results.sh sweep      # domain FD + class agreement, w in {1,1.5,2,3} x NFE in {10,20,50}
-#   bash tools/mnist_results.sh fid        # Inception FID (1,000 samples) for the headline cells (NFE 20)
-# Writes results/mnist_sweep.{csv,json} (+ _fd_vs_w.png, _pareto.png) and results/mnist_fid.{csv,json}.
-# --resume keeps cells already computed (delete the .json files to recompute everything).
+# The MNIST-5k results (README "MNIST-5k results"). Train first (checkpoints every 500 steps are kept):
+#   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml --trainer.max_steps 4000; done
+# then
+#   bash tools/mnist_results.sh curves     # domain FD + class agreement vs training step, w in {1,2}, NFE 20
+#   bash tools/mnist_results.sh probe      # the eps per-image-mean (DC) probe of the DDPM checkpoints
+#   bash tools/mnist_results.sh crosscheck # diffusers DDPMScheduler/DDIMScheduler around the same U-Net
+#   bash tools/mnist_results.sh sweep      # domain FD + agreement, w in {1,1.5,2,3} x NFE in {10,20,50}
+#   bash tools/mnist_results.sh schedules  # constant vs interval guidance at NFE 10 and 20
+#   bash tools/mnist_results.sh fid        # headline Inception FID: 4,500 samples vs the 4,500 training digits
+#   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell)
+# RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
+# the cells already computed (delete the .json to recompute). Outputs go to results/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONWARNINGS=ignore
 GF=.venv/bin/gf
+PY=.venv/bin/python
+RUNS=${RUNS:-runs}
 CLF=results/classifiers/mnist5k_cnn.pt
-[ -f "$CLF" ] || .venv/bin/python tools/train_classifier.py --data mnist --out "$CLF"
-FLOWS=runs/mnist_fmot/checkpoints,runs/mnist_fmcs/checkpoints
-DDPM=runs/mnist_ddpm/checkpoints@ddim+ddpm
+[ -f "$CLF" ] || $PY tools/train_classifier.py --data mnist --out "$CLF"
+final() { echo "$RUNS/mnist_$1/checkpoints/${CKPT:-last.ckpt}"; }
+steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default 1000,2000,3000,4000), comma-separated
+  local run=$1 out="" s f
+  for s in ${STEPS:-1000 2000 3000 4000}; do
+    f=$(ls "$RUNS/mnist_$run/checkpoints/"*"-step=$s.ckpt" 2>/dev/null | head -n 1 || true)
+    [ -n "$f" ] && out="$out,$f$2"
+  done
+  echo "${out#,}"
+}
 case "${1:-sweep}" in
+  curves)
+    CK="$(steps_ckpts fmot ""),$(steps_ckpts fmcs ""),$(steps_ckpts ddpm @ddim)"
+    CK=$(echo "$CK" | sed 's/,,*/,/g; s/^,//; s/,$//')
+    $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance 1,2 --nfe 20 \
+      --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
+      --out results/mnist_curves --resume
+    $PY tools/plot_curves.py --rows results/mnist_curves.json --metric fd agreement --log \
+      --out results/mnist_curves.png
+    ;;
+  probe)
+    $PY bench/eps_dc_probe.py --ckpt "$(steps_ckpts ddpm "")" --out results/eps_dc_probe
+    ;;
+  crosscheck)
+    S=${XSTEPS:-1000}
+    $PY bench/diffusers_crosscheck.py --steps "$S" --gf-ckpt "$(ls "$RUNS"/mnist_ddpm/checkpoints/*-step=$S.ckpt | head -n 1)" \
+      --out results/diffusers_crosscheck
+    ;;
   sweep)
-    $GF evaluate --task image --ckpt "$FLOWS,$DDPM" --solver midpoint --guidance 1,1.5,2,3 \
-      --nfe 10,20,50 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
-      --out results/mnist_sweep --resume
+    $GF evaluate --task image --ckpt "$(final fmot),$(final fmcs),$(final ddpm)@ddim+ddpm" --solver midpoint \
+      --guidance 1,1.5,2,3 --nfe 10,20,50 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement \
+      --classifier "$CLF" --out results/mnist_sweep --resume
+    ;;
+  schedules)
+    $GF evaluate --task image --ckpt "$(final fmot),$(final ddpm)@ddim" --solver midpoint \
+      --guidance "${SCHEDULES:-1,1.5,2,3,interval:2:0.2:0.8,interval:3:0.2:0.8,interval:3:0.4:1,interval:3:0:0.6}" \
+      --nfe 10,20 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
+      --out results/mnist_schedules --resume
     ;;
   fid)
-    $GF evaluate --task image --ckpt "runs/mnist_fmot/checkpoints,${DDPM%+ddpm},runs/mnist_fmcs/checkpoints" \
-      --solver midpoint --guidance "${FID_GUIDANCE:-1,1.25,1.5}" \
-      --nfe "${FID_NFE:-20}" --num-samples 1000 --metrics fid,fd,agreement --classifier "$CLF" \
-      --out results/mnist_fid --resume
+    $GF evaluate --task image --ckpt "$(final fmot),$(final fmcs),$(final ddpm)@ddim" --solver midpoint \
+      --guidance "${FID_GUIDANCE:-1,1.25,1.5}" --nfe 20 --num-samples 4500 --ref-num 4500 \
+      --metrics fid,fd,agreement --classifier "$CLF" --out results/mnist_fid4500 --resume
     ;;
-  *) echo "usage: $0 sweep|fid" >&2; exit 2 ;;
+  fidnoise)
+    for seed in 0 1 2; do
+      $GF evaluate --task image --ckpt "$(final "${FID_METHOD:-fmot}")" --solver midpoint --guidance "${FID_W:-1.5}" \
+        --nfe 20 --num-samples 4500 --ref-num 4500 --metrics fid --seed "$seed" \
+        --out results/mnist_fid4500_seeds --resume
+    done
+    ;;
+  *) echo "usage: $0 curves|probe|crosscheck|sweep|schedules|fid|fidnoise" >&2; exit 2 ;;
 esac

@@ -7,8 +7,17 @@ resolution (``num_res_blocks`` per level, "depth" in the paper's ``tbl:imagenet_
 at the given resolutions with ``num_head_channels`` per head, dropout in every block, zero-initialised
 output convolutions.
 
-Two deviations from ADM needed for the paper's 196 channels (ADM and Meta's flow_matching use 192):
-GroupNorm uses the largest group count <= 32 that divides the channels (28 for 196), and attention
+Normalisation. ADM normalises with 32 groups, which at its widths (>= 128 channels) is >= 4 channels per
+group. Here GroupNorm uses the largest group count <= 32 that divides the channels *and* leaves at least
+``min_group_channels`` (4) channels per group: 28 groups for the paper's 196 channels, 32 for ADM's 192,
+but 4 groups (not 16) for a 16-channel CPU net. A group of one channel is InstanceNorm: it removes every
+channel's per-image mean, and after the output block's norm no channel carries the input's per-image mean
+(its DC) any more. A flow barely notices, but an eps-prediction net must output ``eps ~ x_t`` at high noise,
+DC included, and ``x1 = (x - sigma eps) / alpha`` amplifies the missing DC by ``1 / alpha_0 ~ 150``
+(the grey/white DDPM digits of the first MNIST results; ``tests/test_unet.py`` checks that the net can
+learn the identity, DC included).
+
+A deviation from ADM needed for the paper's 196 channels (ADM and Meta's flow_matching use 192): attention
 projects to ``heads x num_head_channels`` inner channels with ``heads = max(1, ch // num_head_channels)``
 (identical to ADM whenever the channels are a multiple of the head width).
 """
@@ -27,9 +36,11 @@ from gf.nets.embeddings import ClassEmbedding, SinusoidalTimeEmbedding
 __all__ = ["ADMUNet", "ResBlock", "AttentionBlock", "norm_groups"]
 
 
-def norm_groups(channels: int, max_groups: int = 32) -> int:
-    """The largest group count <= ``max_groups`` that divides ``channels``."""
-    return next(g for g in range(min(max_groups, channels), 0, -1) if channels % g == 0)
+def norm_groups(channels: int, max_groups: int = 32, min_group_channels: int = 4) -> int:
+    """The largest group count ``g <= max_groups`` that divides ``channels`` with ``channels / g >=
+    min_group_channels`` (1 group when the channels are fewer than ``min_group_channels``)."""
+    top = max(1, min(max_groups, channels // max(1, min_group_channels)))
+    return next(g for g in range(top, 0, -1) if channels % g == 0)
 
 
 def normalization(channels: int) -> nn.GroupNorm:

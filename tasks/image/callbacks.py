@@ -30,9 +30,10 @@ def image_grid(samples: torch.Tensor, nrow: int) -> torch.Tensor:
 
 
 class SampleGridCallback(Callback):
-    """Every ``every_n_steps`` optimizer steps and when training ends, sample one image per class at each
-    guidance weight with the EMA weights and log the grid (rows = classes, columns = weights) to TensorBoard
-    and to ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
+    """Every ``every_n_steps`` optimizer steps and when training ends, sample ``per_class`` images per class at
+    each guidance weight with the EMA weights (the same noise for every weight) and log the grid (rows =
+    classes, a block of ``per_class`` columns per weight) to TensorBoard and to
+    ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
 
     Optionally also logs Frechet distances on ``fd_samples`` samples per weight against ``fd_ref_num``
     training images (in-memory DataModules): the domain FD in a real-data classifier's features
@@ -40,10 +41,13 @@ class SampleGridCallback(Callback):
     per 1,000 images on 2 CPU cores). Reference statistics are cached in ``{default_root_dir}/fid_refs``.
     """
 
-    def __init__(self, guidance: Sequence[float] = (1.0, 2.0, 3.0), every_n_steps: int = 1000, steps: int = 20,
+    def __init__(self, guidance: Sequence[float | str] = (1.0, 2.0, 3.0), every_n_steps: int = 1000, steps: int = 20,
                  solver: str = "midpoint", num_classes: int = 10, seed: int = 0, fd_classifier: str | None = None,
-                 fid: bool = False, fd_samples: int = 200, fd_ref_num: int = 1000) -> None:
+                 fid: bool = False, fd_samples: int = 200, fd_ref_num: int = 1000, per_class: int = 8) -> None:
         super().__init__()
+        if per_class < 1:
+            raise ValueError(f"SampleGridCallback: per_class must be >= 1, got {per_class}")
+        self.per_class = int(per_class)
         self.guidance, self.every_n_steps, self.steps, self.solver = list(guidance), every_n_steps, steps, solver
         self.num_classes, self.seed, self.fd_classifier, self.fid = num_classes, seed, fd_classifier, fid
         self.fd_samples, self.fd_ref_num = fd_samples, fd_ref_num
@@ -53,18 +57,27 @@ class SampleGridCallback(Callback):
         module = averaged_module(trainer, pl_module)
         was_training = module.training
         module.eval()
-        cond = torch.arange(self.num_classes)
-        res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed)
+        cond = torch.arange(self.num_classes).repeat_interleave(self.per_class)
+        reused = getattr(self, "_grid", (None, None))[0] == trainer.global_step  # final == the last periodic grid
+        if reused:
+            res = self._grid[1]
+        else:
+            res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed)
+            self._grid = (trainer.global_step, res)
         out = Path(trainer.default_root_dir) / "samples"
         if trainer.is_global_zero:
             plot_samples(res.samples, res.guidance, cond, out / f"{tag}.png", nfe=res.nfe,
-                         title=f"step {trainer.global_step}, {self.solver} {self.steps} steps (EMA)")
-            grid = image_grid(res.samples.transpose(0, 1).reshape(-1, *res.samples.shape[2:]), nrow=len(self.guidance))
-            for logger in trainer.loggers:
+                         title=f"step {trainer.global_step}, {self.solver} {self.steps} steps (EMA)",
+                         per_class=self.per_class)
+            # rows = classes; each row holds the per_class samples of every weight, weight-major
+            w, n = res.samples.shape[:2]
+            per_row = res.samples.reshape(w, self.num_classes, self.per_class, *res.samples.shape[2:]).transpose(0, 1)
+            grid = image_grid(per_row.reshape(-1, *res.samples.shape[2:]), nrow=w * self.per_class)
+            for logger in trainer.loggers if not reused else []:
                 if isinstance(logger, TensorBoardLogger):
-                    logger.experiment.add_image("samples/guidance_" + "_".join(f"{w:g}" for w in self.guidance),
+                    logger.experiment.add_image("samples/guidance_" + "_".join(str(w) for w in res.guidance),
                                                 grid, global_step=trainer.global_step)
-        if self.fd_classifier or self.fid:
+        if (self.fd_classifier or self.fid) and not reused:
             self._log_fd(trainer, module)
         module.train(was_training)
 
@@ -88,7 +101,7 @@ class SampleGridCallback(Callback):
             for i, w in enumerate(res.guidance):
                 value = frechet_distance(ext, self._refs[key], res.samples[i])
                 for logger in trainer.loggers:
-                    logger.log_metrics({f"{key}/w{w:g}_nfe{res.nfe[i]:g}": value}, step=trainer.global_step)
+                    logger.log_metrics({f"{key}/w{w}_nfe{res.nfe[i]:g}": value}, step=trainer.global_step)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = trainer.global_step

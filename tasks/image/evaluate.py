@@ -26,10 +26,11 @@ import torch
 import torch.distributed as dist
 from lightning.pytorch import LightningDataModule
 
-from gf.cli import float_list, int_list
+from gf.parsing import guidance_list, int_list
 from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
+from gf.schedules import guidance_label
 from gf.solvers import FIXED_STEP_SOLVERS
 from gf.tasks import Task
 from tasks.image.metrics import ClassifierFeatures, InceptionFeatures, class_agreement, frechet_distance, reference_stats
@@ -72,12 +73,12 @@ def _distributed() -> tuple[int, int]:
     return 0, 1
 
 
-def generate(module, guidance, labels, steps, solver, seed, batch_size):
+def generate(module, guidance, labels, steps, solver, seed, batch_size, label: str = "sampling"):
     """Samples for ``labels`` at every weight; this rank's share only, gathered to all ranks."""
     rank, world = _distributed()
     idx = torch.arange(labels.shape[0])[rank::world]
     res = sample_sweep(module, guidance, labels[idx], steps=steps, solver=solver, seed=seed + 7919 * rank,
-                       batch_size=batch_size)
+                       batch_size=batch_size, progress=label if rank == 0 else False)
     if world == 1:
         return res
     gathered = [None] * world
@@ -90,6 +91,13 @@ def generate(module, guidance, labels, steps, solver, seed, batch_size):
     return res
 
 
+def budgets_of(solver: str, args) -> list[int]:
+    """The step counts of ``--steps``, or ``--nfe`` divided by the solver's stages."""
+    if args.steps is not None:
+        return list(args.steps)
+    return [max(1, n // stages_of(solver)) for n in args.nfe]
+
+
 class ImageTask(Task):
     description = "FID / domain FD / class agreement of class-conditional image checkpoints over guidance x NFE."
 
@@ -98,7 +106,9 @@ class ImageTask(Task):
         parser.add_argument("--ckpt", required=True,
                             help="checkpoint(s) or run checkpoint folder(s), comma-separated (one per method); "
                                  "PATH@ddim+ddpm gives that checkpoint its own solvers")
-        parser.add_argument("--guidance", type=float_list, default=[1.0, 1.5, 2.0, 3.0])
+        parser.add_argument("--guidance", type=guidance_list, default=[1.0, 1.5, 2.0, 3.0],
+                            help="comma-separated weights w (1: unguided) and/or schedules such as "
+                                 "interval:2.0:0.2:0.8 (gf.schedules)")
         parser.add_argument("--steps", type=int_list, default=None, help="solver steps (or give --nfe)")
         parser.add_argument("--nfe", type=int_list, default=None, help="NFE budgets; steps = NFE / solver stages")
         parser.add_argument("--solver", default="midpoint",
@@ -136,10 +146,13 @@ class ImageTask(Task):
         if args.resume and previous.is_file():
             self.done = {self._key(r): r for r in json.loads(previous.read_text())}
         self.rows: list[dict] = []
+        items = []
         for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
             path, _, own = item.partition("@")
-            ckpt_solvers = [s for s in own.split("+") if s] if own else solvers
-            self._evaluate_checkpoint(resolve_checkpoint(path), ckpt_solvers, metrics, extractors, args)
+            items.append((resolve_checkpoint(path), [s for s in own.split("+") if s] if own else solvers))
+        self._cell, self._cells = 0, len(args.steps or args.nfe or []) * sum(len(s) for _, s in items)
+        for ckpt, ckpt_solvers in items:
+            self._evaluate_checkpoint(ckpt, ckpt_solvers, metrics, extractors, args)
         rows = self._all_rows()
         rank, _ = _distributed()
         if rank == 0 and rows:
@@ -164,7 +177,7 @@ class ImageTask(Task):
 
     def _cached(self, ckpt, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
-        found = [self.done.get((str(ckpt), solver, steps, float(w), n, seed)) for w in guidance]
+        found = [self.done.get((str(ckpt), solver, steps, guidance_label(w), n, seed)) for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
         return None
@@ -183,14 +196,17 @@ class ImageTask(Task):
         for solver in solvers:
             if solver in DIFFUSION_SAMPLERS and not isinstance(module, DiffusionModule):
                 print(f"skipping solver {solver!r} for {ckpt} ({method}: ddpm/ddim apply to diffusion checkpoints)")
+                self._cell += len(budgets_of(solver, args))
                 continue
-            budgets = args.steps if args.steps is not None else [max(1, n // stages_of(solver)) for n in args.nfe]
+            budgets = budgets_of(solver, args)
             for steps in budgets:
+                self._cell += 1
                 cached = self._cached(ckpt, solver, steps, args.guidance, int(labels.numel()), args.seed, metrics)
                 if cached is not None:
                     rows += cached
                     continue
-                res = generate(module, args.guidance, labels, steps, solver, args.seed, args.batch_size)
+                res = generate(module, args.guidance, labels, steps, solver, args.seed, args.batch_size,
+                               label=f"cell {self._cell}/{self._cells} {method} {solver} {steps} steps")
                 for i, w in enumerate(res.guidance):
                     row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
                            "num_samples": int(labels.numel()), "seed": args.seed, "checkpoint": str(ckpt),
@@ -223,8 +239,10 @@ def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
     for ax, (method, solver) in zip(axes[0], keys):
         sub = [r for r in rows if (r["method"], r["solver"]) == (method, solver)]
         for nfe in sorted({r["nfe"] for r in sub}):
-            pts = sorted((r["guidance"], r[metric]) for r in sub if r["nfe"] == nfe)
-            ax.plot(*zip(*pts), marker="o", label=f"NFE {nfe:g}")
+            # constant weights on the w axis; schedules (spec strings) are in the table and the Pareto plot
+            pts = sorted((r["guidance"], r[metric]) for r in sub if r["nfe"] == nfe and not isinstance(r["guidance"], str))
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=f"NFE {nfe:g}")
         ax.set_title(f"{method} ({solver})")
         ax.set_xlabel("guidance weight w")
         ax.set_ylabel(metric)

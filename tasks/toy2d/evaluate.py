@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from datamodules.toy2d import GaussianMixture2D
-from gf.cli import float_list, int_list
+from gf.parsing import guidance_list, int_list
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.tasks import Task
@@ -50,7 +50,8 @@ class Toy2DTask(Task):
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--ckpt", required=True)
-        parser.add_argument("--guidance", type=float_list, default=[1.0, 2.0, 3.0, 4.0])
+        parser.add_argument("--guidance", type=guidance_list, default=[1.0, 2.0, 3.0, 4.0],
+                            help="weights w (1: unguided) and/or schedules such as interval:3:0.2:0.8 (gf.schedules)")
         parser.add_argument("--steps", type=int_list, default=[20])
         parser.add_argument("--solver", default="midpoint")
         parser.add_argument("--num-samples", type=int, default=2000, help="samples per component")
@@ -71,7 +72,8 @@ class Toy2DTask(Task):
         y = torch.arange(mixture.num_components).repeat_interleave(args.num_samples)
         rows = []
         for steps in args.steps:
-            res = sample_sweep(module, args.guidance, y, steps=steps, solver=args.solver, seed=args.seed)
+            res = sample_sweep(module, args.guidance, y, steps=steps, solver=args.solver, seed=args.seed,
+                               progress=f"{steps} steps")
             for i, w in enumerate(res.guidance):
                 rows.append({
                     "guidance": w, "steps": steps, "solver": res.meta["solver"], "nfe": res.nfe[i],

@@ -1,0 +1,79 @@
+"""Learning curves from a ``gf evaluate --task image`` table over checkpoints of several training steps.
+
+Reads ``{rows}.json`` (rows with ``checkpoint`` paths such as ``.../epoch=7-step=500.ckpt``), takes the
+training step from the file name, and plots ``metric`` vs step, one line per method x solver x guidance.
+Writes the PNG and prints the table it plotted (method, step, guidance, metric).
+
+    python tools/plot_curves.py --rows results/mnist_curves.json --metric fd --out results/mnist_curves.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+
+def step_of(checkpoint: str) -> int:
+    m = re.search(r"step=(\d+)", Path(checkpoint).name)
+    if m is None:
+        raise ValueError(f"cannot read the training step from checkpoint name {checkpoint!r} (expected 'step=N')")
+    return int(m.group(1))
+
+
+def curves(rows: list[dict], metric: str) -> dict[tuple, list[tuple[int, float]]]:
+    out: dict[tuple, list[tuple[int, float]]] = {}
+    for r in rows:
+        if metric not in r:
+            raise KeyError(f"row for {r.get('checkpoint')} has no {metric!r}; columns: {sorted(r)}")
+        key = (r["method"], r["solver"], r["nfe"], r["guidance"])
+        out.setdefault(key, []).append((step_of(r["checkpoint"]), float(r[metric])))
+    return {k: sorted(v) for k, v in sorted(out.items(), key=lambda kv: tuple(map(str, kv[0])))}
+
+
+def main(argv=None) -> Path:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rows", required=True, help="the JSON table written by gf evaluate --task image")
+    p.add_argument("--metric", nargs="+", default=["fd", "agreement"])
+    p.add_argument("--out", required=True, help="PNG path")
+    p.add_argument("--log", action="store_true", help="log scale for the first metric")
+    args = p.parse_args(argv)
+    path = Path(args.rows)
+    if not path.is_file():
+        sys.exit(f"plot_curves: {path} not found (run gf evaluate --task image ... --out {path.with_suffix('')})")
+    rows = json.loads(path.read_text())
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(args.metric), figsize=(4.6 * len(args.metric), 3.6), squeeze=False)
+    for j, metric in enumerate(args.metric):
+        ax = axes[0][j]
+        for (method, solver, nfe, w), pts in curves(rows, metric).items():
+            ax.plot(*zip(*pts), marker="o", label=f"{method} ({solver}, NFE {nfe:g}) w={w}",
+                    linestyle="-" if str(w) in ("1", "1.0") else "--")
+            for step, value in pts:
+                print(f"{metric}\t{method}\t{solver}\tnfe={nfe:g}\tw={w}\tstep={step}\t{value:.4g}")
+        ax.set_xlabel("training step")
+        ax.set_ylabel({"fd": "domain FD (lower is better)", "fid": "FID", "agreement": "class agreement"}.get(metric, metric))
+        if j == 0 and args.log:
+            ax.set_yscale("log")
+        ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    n = {r["num_samples"] for r in rows}
+    fig.suptitle(f"{path.name}: {', '.join(map(str, sorted(n)))} samples per point, reference {rows[0]['reference']}",
+                 fontsize=8)
+    fig.tight_layout()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    print(f"wrote {out}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
