@@ -129,10 +129,18 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--ref-num", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "results/diffusers_crosscheck"))
+    p.add_argument("--no-train", action="store_true",
+                   help="skip the diffusers-trained net; only score --gf-ckpt under gf's and diffusers' DDIM")
     args = p.parse_args(argv)
     cfg = config_values(Path(args.config))
+    if args.no_train and not args.gf_ckpt:
+        p.error("--no-train needs --gf-ckpt")
     t0 = time.time()
-    net, dm = train(cfg, args.steps)
+    if args.no_train:
+        net, dm = None, MNISTDataModule(batch_size=cfg["batch_size"], seed=0)
+        dm.setup()
+    else:
+        net, dm = train(cfg, args.steps)
     train_s = time.time() - t0
     ext = ClassifierFeatures(args.classifier)
     ref = reference_stats(ext, dm.train_x[: args.ref_num], "mnist5k-train", ROOT / "results/fid_refs")[:3]
@@ -141,7 +149,7 @@ def main(argv=None) -> list[dict]:
     common = {"train_steps": args.steps, "nfe": args.sample_steps, "num_samples": args.num_samples,
               "reference": f"mnist5k-train[:{args.ref_num}]", "seed": args.seed}
     rows = []
-    for w in ws:
+    for w in ws if net is not None else []:
         x = sample_ddim(net, labels, w, args.sample_steps, args.seed)
         rows.append({"impl": "diffusers DDPMScheduler+DDIMScheduler", "guidance": w, **common,
                      **score(x, labels, ext, ref, args.classifier), "train_s": round(train_s)})
@@ -152,6 +160,12 @@ def main(argv=None) -> list[dict]:
         for i, w in enumerate(ws):
             rows.append({"impl": f"gf DiffusionModule ({Path(args.gf_ckpt).name})", "guidance": w, **common,
                          **score(res.samples[i], labels, ext, ref, args.classifier)})
+            print(format_table(rows[-1:]), flush=True)
+        # the same gf-trained net under diffusers' DDIM: separates the sampler from the training
+        for w in ws:
+            x = sample_ddim(module.net, labels, w, args.sample_steps, args.seed)
+            rows.append({"impl": f"gf-trained net + diffusers DDIMScheduler ({Path(args.gf_ckpt).name})",
+                         "guidance": w, **common, **score(x, labels, ext, ref, args.classifier)})
             print(format_table(rows[-1:]), flush=True)
     write_table(rows, args.out)
     print(format_table(rows, ["impl", "train_steps", "guidance", "nfe", "num_samples", "fd", "agreement"]))

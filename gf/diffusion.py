@@ -55,6 +55,13 @@ class DiffusionModule(GuidedFlowModule):
         ode_t_max: the probability-flow ODE evaluates VP coefficients at ``min(t, ode_t_max)``, since
             ``d_sigma_t`` diverges at ``t = 1``.
         prediction: what the network predicts: ``"epsilon"`` (the noise ``x0``; the paper's setting) or ``"v"``.
+        ddim_eps: the noise a ``ddim`` step carries when ``clip_x1`` clipped ``x1_hat``: ``"raw"`` keeps the
+            predicted eps (diffusers' ``DDIMScheduler``), ``"from_x1"`` re-derives it from the clipped ``x1_hat``
+            (ADM's ``ddim_sample``). Default: ``"raw"`` when the network predicts eps (keep what the net
+            predicted), ``"from_x1"`` for v (neither is the net's output, and the pair stays consistent).
+            Measured on MNIST-5k, step 2000, NFE 20 (README): eps + raw had class agreement 0.904 / 0.990 at
+            w = 1 / 2 where eps + from_x1 had 0.848 / 0.976; v + raw fell to 0.746 at w = 2.
+            Without clipping the two are the same.
     """
 
     def __init__(
@@ -72,6 +79,7 @@ class DiffusionModule(GuidedFlowModule):
         clip_x1: float | None = None,
         ode_t_max: float = 1.0 - 1e-4,
         prediction: str = "epsilon",
+        ddim_eps: str | None = None,
     ) -> None:
         super().__init__(
             net=net,
@@ -96,7 +104,11 @@ class DiffusionModule(GuidedFlowModule):
         if prediction not in PREDICTIONS:
             raise ValueError(f"unknown prediction {prediction!r}; choose one of {PREDICTIONS}")
         self.temperature, self.clip_x1, self.ode_t_max = float(temperature), clip_x1, float(ode_t_max)
-        self.prediction = prediction
+        if ddim_eps is None:
+            ddim_eps = "raw" if prediction == "epsilon" else "from_x1"
+        if ddim_eps not in ("raw", "from_x1"):
+            raise ValueError(f"unknown ddim_eps {ddim_eps!r}; choose 'raw' (diffusers) or 'from_x1' (ADM)")
+        self.prediction, self.ddim_eps = prediction, ddim_eps
 
     def regression_loss(self, pred: Tensor, ps) -> Tensor:
         """Noise regression ``||eps_theta - x0||^2``, or ``||v_theta - v||^2`` for v-prediction."""
@@ -113,7 +125,8 @@ class DiffusionModule(GuidedFlowModule):
         return out if self.prediction == "epsilon" else self.path.v_to_epsilon(out, x, t)
 
     def _eps_and_x1(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> tuple[Tensor, Tensor]:
-        """The guided ``(eps_hat, x1_hat)``; ``x1_hat`` clipped (and ``eps_hat`` made consistent) with ``clip_x1``."""
+        """The guided ``(eps_hat, x1_hat)``; ``x1_hat`` clipped with ``clip_x1``, and ``eps_hat`` re-derived from
+        it when ``ddim_eps="from_x1"``."""
         out = self.guided_prediction(t, x, cond, guidance)
         if self.prediction == "epsilon":
             eps, x1 = out, self.path.epsilon_to_x1(out, x, t)
@@ -121,7 +134,8 @@ class DiffusionModule(GuidedFlowModule):
             eps, x1 = self.path.v_to_epsilon(out, x, t), self.path.v_to_x1(out, x, t)
         if self.clip_x1 is not None:
             x1 = x1.clamp(-self.clip_x1, self.clip_x1)
-            eps = self.path.x1_to_epsilon(x1, x, t)
+            if self.ddim_eps == "from_x1":
+                eps = self.path.x1_to_epsilon(x1, x, t)
         return eps, x1
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:

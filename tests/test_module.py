@@ -183,3 +183,26 @@ def test_sweep_follows_module_dtype_and_reports_adaptive_nfe():
     res = sample_sweep(m, [1.0, 2.0], torch.arange(3).repeat(4), solver="dopri5", batch_size=5)
     assert res.samples.dtype == torch.float64 and res.samples.shape == (2, 12, 2)
     assert len(res.meta["nfe_per_batch"][0]) == 3 and all(n > 0 for n in res.nfe)
+
+
+def test_ddim_eps_conventions():
+    with pytest.raises(ValueError, match="ddim_eps"):
+        DiffusionModule(small_net(), ddim_eps="clip")
+    torch.manual_seed(0)
+    net = small_net()
+    for p in net.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    y, x0 = torch.tensor([0, 1, 2, 0]), torch.randn(4, 2)
+    out = {}
+    for clip in (None, 0.5):
+        for mode in ("raw", "from_x1"):
+            m = DiffusionModule(net, data_shape=[2], clip_x1=clip, ddim_eps=mode)
+            out[clip, mode] = m.sample(cond=y, x0=x0, steps=8, solver="ddim")
+    torch.testing.assert_close(out[None, "raw"], out[None, "from_x1"])  # without clipping they are the same
+    assert not torch.allclose(out[0.5, "raw"], out[0.5, "from_x1"])
+    assert out[0.5, "raw"].abs().max() <= 0.5 + 1e-6 and out[0.5, "from_x1"].abs().max() <= 0.5 + 1e-6
+
+
+def test_ddim_eps_default_follows_the_prediction():
+    assert DiffusionModule(small_net()).ddim_eps == "raw"
+    assert DiffusionModule(small_net(), prediction="v").ddim_eps == "from_x1"

@@ -50,7 +50,7 @@ def method_name(module) -> str:
     from gf.paths import CondOTScheduler, CosineScheduler
 
     if isinstance(module, DiffusionModule):
-        return "DDPM"
+        return "DDPM" if getattr(module, "prediction", "epsilon") == "epsilon" else f"DDPM ({module.prediction})"
     return {CondOTScheduler: "FM-OT", CosineScheduler: "FM-CS"}.get(type(module.scheduler), type(module.scheduler).__name__)
 
 
@@ -211,6 +211,8 @@ class ImageTask(Task):
                     row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
                            "num_samples": int(labels.numel()), "seed": args.seed, "checkpoint": str(ckpt),
                            "reference": f"{dataset}[:{real.shape[0]}]"}
+                    if isinstance(module, DiffusionModule):
+                        row.update(prediction=module.prediction, ddim_eps=module.ddim_eps, clip_x1=module.clip_x1)
                     for name, ext in extractors.items():
                         mu, sigma, n, _ = refs[name]
                         row[name] = frechet_distance(ext, (mu, sigma, n), res.samples[i])
