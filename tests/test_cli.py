@@ -86,6 +86,20 @@ def test_evaluate_unknown_task_lists_known(tmp_path):
     assert proc.returncode != 0 and "unknown task 'nope'" in proc.stderr and "toy2d" in proc.stderr
 
 
+def test_sample_takes_guidance_schedules(trained):
+    out = trained / "sched.pt"
+    proc = gf("sample", "--ckpt", trained / "run" / "checkpoints", "--guidance", "1,interval:3:0.2:0.8",
+              "--num-samples", 20, "--steps", 5, "--solver", "euler", "--out", out, cwd=trained)
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["guidance"] == [1.0, "interval:3:0.2:0.8"] and summary["nfe"] == [5, 5]
+    data = torch.load(out, weights_only=False)
+    assert data["meta"]["guidance"] == [1.0, "interval:3:0.2:0.8"] and torch.isnan(data["guidance"][1])
+    assert "sampling" in proc.stderr or "gf sample" in proc.stderr  # the progress bar
+    bad = gf("sample", "--ckpt", trained / "run" / "checkpoints", "--guidance", "interval:3:0.8", cwd=trained,
+             check=False)
+    assert bad.returncode == 2 and "interval takes 3 numbers" in bad.stderr
+
+
 def test_evaluate_toy2d(trained):
     out = trained / "eval"
     gf("evaluate", "--task", "toy2d", "--ckpt", trained / "run" / "checkpoints" / "last.ckpt",

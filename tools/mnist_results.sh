@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The MNIST-5k results (README "MNIST-5k results"). Train first (checkpoints every 500 steps are kept):
-#   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml --trainer.max_steps 4000; done
+#   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml; done
+#   .venv/bin/gf fit -c configs/mnist_ddpm.yaml --model.init_args.prediction v --trainer.default_root_dir runs/mnist_ddpm_v
 # then
 #   bash tools/mnist_results.sh curves     # domain FD + class agreement vs training step, w in {1,2}, NFE 20
 #   bash tools/mnist_results.sh probe      # the eps per-image-mean (DC) probe of the DDPM checkpoints
@@ -20,9 +21,9 @@ RUNS=${RUNS:-runs}
 CLF=results/classifiers/mnist5k_cnn.pt
 [ -f "$CLF" ] || $PY tools/train_classifier.py --data mnist --out "$CLF"
 final() { echo "$RUNS/mnist_$1/checkpoints/${CKPT:-last.ckpt}"; }
-steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default 1000,2000,3000,4000), comma-separated
+steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default 1000 1500 2000), comma-separated
   local run=$1 out="" s f
-  for s in ${STEPS:-1000 2000 3000 4000}; do
+  for s in ${STEPS:-1000 1500 2000}; do
     f=$(ls "$RUNS/mnist_$run/checkpoints/"*"-step=$s.ckpt" 2>/dev/null | head -n 1 || true)
     [ -n "$f" ] && out="$out,$f$2"
   done
@@ -30,7 +31,7 @@ steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default 1000,2000,3
 }
 case "${1:-sweep}" in
   curves)
-    CK="$(steps_ckpts fmot ""),$(steps_ckpts fmcs ""),$(steps_ckpts ddpm @ddim)"
+    CK="$(steps_ckpts fmot ""),$(steps_ckpts fmcs ""),$(steps_ckpts ddpm @ddim),$(steps_ckpts ddpm_v @ddim)"
     CK=$(echo "$CK" | sed 's/,,*/,/g; s/^,//; s/,$//')
     $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance 1,2 --nfe 20 \
       --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
@@ -52,14 +53,14 @@ case "${1:-sweep}" in
       --classifier "$CLF" --out results/mnist_sweep --resume
     ;;
   schedules)
-    $GF evaluate --task image --ckpt "$(final fmot),$(final ddpm)@ddim" --solver midpoint \
-      --guidance "${SCHEDULES:-1,1.5,2,3,interval:2:0.2:0.8,interval:3:0.2:0.8,interval:3:0.4:1,interval:3:0:0.6}" \
+    $GF evaluate --task image --ckpt "$(final fmot),$(final ddpm_v)@ddim" --solver midpoint \
+      --guidance "${SCHEDULES:-1,1.5,2,3,interval:2:0.2:0.8,interval:3:0.2:0.8}" \
       --nfe 10,20 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
       --out results/mnist_schedules --resume
     ;;
   fid)
-    $GF evaluate --task image --ckpt "$(final fmot),$(final fmcs),$(final ddpm)@ddim" --solver midpoint \
-      --guidance "${FID_GUIDANCE:-1,1.25,1.5}" --nfe 20 --num-samples 4500 --ref-num 4500 \
+    $GF evaluate --task image --ckpt "$(final fmot),$(final fmcs),$(final ddpm)@ddim,$(final ddpm_v)@ddim" \
+      --solver midpoint --guidance "${FID_GUIDANCE:-1,1.25,1.5}" --nfe 20 --num-samples 4500 --ref-num 4500 \
       --metrics fid,fd,agreement --classifier "$CLF" --out results/mnist_fid4500 --resume
     ;;
   fidnoise)
