@@ -127,3 +127,12 @@ def test_diffusion_samplers_take_schedules():
     a = module.sample(cond=y, guidance="linear:2:2", steps=5, solver="ddim", x0=x0)
     torch.testing.assert_close(a, module.sample(cond=y, guidance=2.0, steps=5, solver="ddim", x0=x0))
     assert module.last_nfe == 5
+
+
+def test_list_parsers():
+    from gf.parsing import float_list, int_list
+
+    assert float_list("1, 2.5,") == [1.0, 2.5] and int_list("10,20") == [10, 20]
+    for fn, bad in ((float_list, "1,x"), (int_list, "1.5")):
+        with pytest.raises(argparse.ArgumentTypeError, match="comma-separated"):
+            fn(bad)

@@ -14,8 +14,8 @@ but 4 groups (not 16) for a 16-channel CPU net. A group of one channel is Instan
 channel's per-image mean, and after the output block's norm no channel carries the input's per-image mean
 (its DC) any more. A flow barely notices, but an eps-prediction net must output ``eps ~ x_t`` at high noise,
 DC included, and ``x1 = (x - sigma eps) / alpha`` amplifies the missing DC by ``1 / alpha_0 ~ 150``
-(the grey/white DDPM digits of the first MNIST results; ``tests/test_unet.py`` checks that the net can
-learn the identity, DC included).
+(the grey/white DDPM digits of the first MNIST results; ``tests/test_unet.py`` checks that a per-channel
+offset vanishes under one channel per group and survives under four).
 
 A deviation from ADM needed for the paper's 196 channels (ADM and Meta's flow_matching use 192): attention
 projects to ``heads x num_head_channels`` inner channels with ``heads = max(1, ch // num_head_channels)``
