@@ -113,7 +113,13 @@ def evaluate_main(argv: Sequence[str]):
     parser = argparse.ArgumentParser(prog=f"gf evaluate --task {known.task}", description=task_cls.description)
     task_cls.add_arguments(parser)
     args = parser.parse_args(rest)
-    return task_cls().run(args)
+    try:
+        return task_cls().run(args)
+    except (ValueError, KeyError, FileNotFoundError, ImportError) as e:
+        if os.environ.get("GF_DEBUG"):
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        sys.exit(f"gf evaluate --task {known.task}: {msg}  (GF_DEBUG=1 shows the traceback)")
 
 
 USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...

@@ -13,7 +13,9 @@ with ``t ~ U[0, 1]`` and, by default, the VP scheduler (:class:`gf.paths.VPSched
 (``t = 0`` noise, ``t = 1`` data). Guidance combines noise predictions with the same convention
 as the flows, ``eps~ = (1 - w) eps(x) + w eps(x | y)`` (``w = 1``: unguided).
 
-Samplers (``solver=``), on a grid ``0 = t_0 < ... < t_K = 1`` of ``K = steps`` steps, one NFE each:
+Samplers (``solver=``), on a grid ``0 = t_0 < ... < t_K = 1`` of ``K = steps`` steps, one NFE each (uniform in
+``t``; with a discrete-time schedule such as Decision Diffuser's 200-step cosine one,
+:class:`gf.paths.CosineDiffusionScheduler`, the grid is ``K`` of its trained steps, evenly respaced):
 
 * ``"ddpm"``: ancestral sampling with the Gaussian posterior ``q(x_s | x_t, x1_hat)`` (Ho et al. 2020,
   in the continuous-time form of Kingma et al. 2021). ``temperature`` scales the injected noise
@@ -110,10 +112,9 @@ class DiffusionModule(GuidedFlowModule):
             raise ValueError(f"unknown ddim_eps {ddim_eps!r}; choose 'raw' (diffusers) or 'from_x1' (ADM)")
         self.prediction, self.ddim_eps = prediction, ddim_eps
 
-    def regression_loss(self, pred: Tensor, ps) -> Tensor:
-        """Noise regression ``||eps_theta - x0||^2``, or ``||v_theta - v||^2`` for v-prediction."""
-        target = ps.x0 if self.prediction == "epsilon" else self.path.v_target(ps.x0, ps.x1, ps.t)
-        return torch.mean((pred - target) ** 2)
+    def regression_target(self, ps) -> Tensor:
+        """The noise ``x0`` (``||eps_theta - x0||^2``), or ``v = alpha x0 - sigma x1`` for v-prediction."""
+        return ps.x0 if self.prediction == "epsilon" else self.path.v_target(ps.x0, ps.x1, ps.t)
 
     def guided_prediction(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
         """``(1 - w) f(x) + w f(x | y)`` of the network output ``f`` (eps or v) in one batched forward."""
@@ -152,6 +153,8 @@ class DiffusionModule(GuidedFlowModule):
                 raise ValueError("t_grid for ddpm/ddim must be a strictly increasing 1-D sequence of >= 2 times")
         elif steps is None or int(steps) < 1:
             raise ValueError(f"{solver} needs steps >= 1, got {steps}")
+        elif getattr(self.scheduler, "discrete", False):  # the trained diffusion steps, respaced to `steps`
+            grid = self.scheduler.grid(int(steps), device=x0.device, dtype=x0.dtype)
         else:
             grid = torch.linspace(0.0, 1.0, int(steps) + 1, dtype=x0.dtype, device=x0.device)
         return self._discrete_sample(x0, cond, guidance, grid, solver, Known.of(ode.get("known"), x0), generator,

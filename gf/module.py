@@ -213,19 +213,40 @@ class GuidedFlowModule(LightningModule):
 
     # --- training ----------------------------------------------------------------------------------------------
 
-    def loss(self, x1: Tensor, cond: Any, generator: torch.Generator | None = None) -> Tensor:
-        """The CFM loss of ``e:cfm_loss`` on a batch (one ``t``, ``x0`` and dropout draw per sample)."""
+    def loss(self, x1: Tensor, cond: Any, generator: torch.Generator | None = None,
+             known: Known | tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """The CFM loss of ``e:cfm_loss`` on a batch (one ``t``, ``x0`` and dropout draw per sample).
+
+        ``known`` (a :class:`gf.solvers.Known`, as at sampling) conditions on given coordinates the way
+        ``algo:sampling_rl`` samples: they are set to their values in ``x_t`` and left out of the loss
+        (the RL planner's current state, a TTS prompt). A scheduler with ``discrete = True``
+        (:class:`gf.paths.DiscreteScheduler`) draws ``t`` from its diffusion steps instead of ``U[0, 1]``.
+        """
         b = x1.shape[0]
-        t = torch.rand(b, device=x1.device, dtype=x1.dtype, generator=generator)
+        if getattr(self.scheduler, "discrete", False):
+            t = self.scheduler.train_times(b, device=x1.device, dtype=x1.dtype, generator=generator)
+        else:
+            t = torch.rand(b, device=x1.device, dtype=x1.dtype, generator=generator)
         x0 = torch.randn(x1.shape, device=x1.device, dtype=x1.dtype, generator=generator)
         null_mask = sample_null_mask(b, self.p_uncond, device=x1.device, generator=generator)
         ps = self.path.sample(x0=x0, x1=x1, t=t)
+        known = Known.of(known, x1)
+        if known is not None:
+            ps.x_t = known.apply(ps.x_t)
         pred = call_net(self.net, t, ps.x_t, cond, null_mask if cond is not None else None)
-        return self.regression_loss(pred, ps)
+        return self.regression_loss(pred, ps, known)
 
-    def regression_loss(self, pred: Tensor, ps) -> Tensor:
-        """Velocity regression ``||u_theta - dx_t||^2``."""
-        return torch.mean((pred - ps.dx_t) ** 2)
+    def regression_target(self, ps) -> Tensor:
+        """The regression target: the conditional velocity ``dx_t``."""
+        return ps.dx_t
+
+    def regression_loss(self, pred: Tensor, ps, known: Known | None = None) -> Tensor:
+        """``mean ||pred - target||^2`` (velocity regression here), over the coordinates not in ``known``."""
+        err = (pred - self.regression_target(ps)) ** 2
+        if known is None:
+            return torch.mean(err)
+        free = (~known.mask).expand_as(err).to(err.dtype)
+        return (err * free).sum() / free.sum().clamp(min=1.0)
 
     def on_train_start(self) -> None:
         # seed_everything gives every rank the same seed; offset it so that the t, x0 and dropout draws of

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -35,6 +36,11 @@ __all__ = [
     "CondOTScheduler",
     "CosineScheduler",
     "VPScheduler",
+    "DiscreteScheduler",
+    "CosineDiffusionScheduler",
+    "LinearDiffusionScheduler",
+    "cosine_alpha_bars",
+    "linear_alpha_bars",
     "PathSample",
     "AffineGaussianPath",
     "expand_time",
@@ -138,6 +144,119 @@ class VPScheduler(Scheduler):
 
     def __repr__(self) -> str:
         return f"VPScheduler(beta_min={self.beta_min}, beta_max={self.beta_max})"
+
+
+def cosine_alpha_bars(num_timesteps: int, s: float = 0.008, max_beta: float = 0.999) -> Tensor:
+    """Nichol & Dhariwal (2021)'s cosine schedule, as Decision Diffuser computes it (float64).
+
+    ``f(u) = cos((u + s) / (1 + s) * pi / 2)^2`` on ``u = k / T``, ``k = 0..T``; ``beta_k = 1 - f((k+1)/T) / f(k/T)``
+    clipped to ``[0, max_beta]``; ``alpha_bar_k = prod_{j <= k} (1 - beta_j)`` for ``k = 0..T-1``.
+    Without the clip ``alpha_bar_{T-1}`` would be exactly 0; with it, ``alpha_bar_{T-1} = 0.001 alpha_bar_{T-2}``.
+    """
+    if num_timesteps < 1:
+        raise ValueError(f"num_timesteps must be >= 1, got {num_timesteps}")
+    u = torch.arange(num_timesteps + 1, dtype=torch.float64) / num_timesteps
+    f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
+    f = f / f[0]
+    betas = (1 - f[1:] / f[:-1]).clamp(0.0, max_beta)
+    return torch.cumprod(1 - betas, dim=0)
+
+
+def linear_alpha_bars(num_timesteps: int = 1000, beta_start: float = 1e-4, beta_end: float = 0.02) -> Tensor:
+    """Ho et al. (2020)'s linear schedule: ``beta_k`` evenly spaced in ``[beta_start, beta_end]`` (float64)."""
+    if num_timesteps < 1:
+        raise ValueError(f"num_timesteps must be >= 1, got {num_timesteps}")
+    betas = torch.linspace(beta_start, beta_end, num_timesteps, dtype=torch.float64)
+    return torch.cumprod(1 - betas, dim=0)
+
+
+class DiscreteScheduler(Scheduler):
+    """A discrete-time DDPM schedule of ``T`` steps, in flow time.
+
+    Diffusion step ``k = 0..T-1`` (``k = 0`` the least noisy) with ``x_k = sqrt(alpha_bar_k) x1 +
+    sqrt(1 - alpha_bar_k) eps`` sits at flow time ``t_k = 1 - (k + 1) / T``: ``t_{T-1} = 0`` is the noisiest step
+    and ``t = 1`` is the data (``alpha_bar = 1``). So ``alpha_t = sqrt(alpha_bar)`` and ``sigma_t =
+    sqrt(1 - alpha_bar)`` at the knots; between knots ``log alpha_bar`` is linear in ``t`` (only the probability-flow
+    ODE solvers evaluate there).
+
+    ``discrete = True`` tells :class:`gf.module.GuidedFlowModule` to train on the knots (``k ~ U{0..T-1}``, as
+    DDPM does) and :class:`gf.diffusion.DiffusionModule` to sample on them: :meth:`grid` with ``K = T`` steps
+    visits every step (ancestral DDPM exactly), with ``K < T`` the ``K`` evenly spaced steps of Nichol & Dhariwal's
+    respacing, then ``t = 1``. Each step is one network evaluation.
+    """
+
+    discrete = True
+
+    def __init__(self, alpha_bars: Sequence[float] | Tensor) -> None:
+        ab = torch.as_tensor(alpha_bars, dtype=torch.float64).flatten()
+        if ab.numel() < 1 or not bool(((ab > 0) & (ab < 1)).all()) or not bool((ab[1:] <= ab[:-1]).all()):
+            raise ValueError("DiscreteScheduler needs alpha_bars in (0, 1), non-increasing in the diffusion step k")
+        self.num_timesteps = int(ab.numel())
+        t_knots = 1 - (torch.arange(self.num_timesteps, dtype=torch.float64) + 1) / self.num_timesteps
+        # ascending flow time: knots k = T-1 .. 0, then the data at t = 1
+        self._times = torch.cat([t_knots.flip(0), torch.ones(1, dtype=torch.float64)])
+        self._log_ab = torch.cat([ab.log().flip(0), torch.zeros(1, dtype=torch.float64)])
+
+    @property
+    def alpha_bars(self) -> Tensor:
+        """``alpha_bar_k`` for ``k = 0..T-1`` (float64)."""
+        return self._log_ab[:-1].flip(0).exp()
+
+    def timesteps(self) -> Tensor:
+        """The flow times ``t_k`` of the diffusion steps ``k = 0..T-1`` (float64)."""
+        return self._times[:-1].flip(0)
+
+    def train_times(self, n: int, device=None, dtype=torch.float32, generator: torch.Generator | None = None) -> Tensor:
+        """``n`` flow times ``t_k`` with ``k ~ U{0, ..., T-1}`` (DDPM's training distribution)."""
+        k = torch.randint(0, self.num_timesteps, (n,), device=device, generator=generator)
+        return (1 - (k.to(torch.float64) + 1) / self.num_timesteps).to(dtype)
+
+    def grid(self, steps: int, device=None, dtype=torch.float32) -> Tensor:
+        """The ascending sampling grid of ``steps`` diffusion steps (``steps + 1`` times ending at ``t = 1``)."""
+        if not 1 <= int(steps) <= self.num_timesteps:
+            raise ValueError(f"a {self.num_timesteps}-step discrete schedule samples with 1..{self.num_timesteps} "
+                             f"steps, got {steps}")
+        k = torch.linspace(self.num_timesteps - 1, 0, int(steps), dtype=torch.float64).round()
+        t = 1 - (k + 1) / self.num_timesteps
+        return torch.cat([t, torch.ones(1, dtype=torch.float64)]).to(device=device, dtype=dtype)
+
+    def __call__(self, t: Tensor) -> SchedulerOutput:
+        t = torch.as_tensor(t)
+        times, log_ab = self._times.to(t.device), self._log_ab.to(t.device)
+        tt = t.to(torch.float64).clamp(0.0, 1.0)
+        i = torch.searchsorted(times, tt.reshape(-1), right=True).clamp(1, times.numel() - 1).reshape(tt.shape)
+        t0, t1 = times[i - 1], times[i]
+        slope = (log_ab[i] - log_ab[i - 1]) / (t1 - t0)
+        la = torch.where(tt >= t1, log_ab[i], log_ab[i - 1] + slope * (tt - t0))  # exact at the knots
+        alpha = torch.exp(0.5 * la)
+        sigma = torch.sqrt(torch.clamp(-torch.expm1(la), min=0.0) + 0.0)  # + 0.0: no -0.0 at t = 1
+        d_alpha = 0.5 * alpha * slope
+        d_sigma = -alpha * d_alpha / sigma
+        dtype = t.dtype if t.is_floating_point() else torch.get_default_dtype()
+        return SchedulerOutput(alpha_t=alpha.to(dtype), sigma_t=sigma.to(dtype), d_alpha_t=d_alpha.to(dtype),
+                               d_sigma_t=d_sigma.to(dtype))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(num_timesteps={self.num_timesteps})"
+
+
+class CosineDiffusionScheduler(DiscreteScheduler):
+    """Decision Diffuser's schedule: Nichol & Dhariwal's cosine ``alpha_bar`` (:func:`cosine_alpha_bars`), ``T`` steps.
+
+    The paper's RL baseline uses ``num_timesteps = 200`` (``app:expr_details``).
+    """
+
+    def __init__(self, num_timesteps: int = 200, s: float = 0.008, max_beta: float = 0.999) -> None:
+        self.s, self.max_beta = float(s), float(max_beta)
+        super().__init__(cosine_alpha_bars(num_timesteps, s, max_beta))
+
+
+class LinearDiffusionScheduler(DiscreteScheduler):
+    """Ho et al.'s linear-beta DDPM schedule (diffusers' ``DDPMScheduler`` default), ``T`` steps."""
+
+    def __init__(self, num_timesteps: int = 1000, beta_start: float = 1e-4, beta_end: float = 0.02) -> None:
+        self.beta_start, self.beta_end = float(beta_start), float(beta_end)
+        super().__init__(linear_alpha_bars(num_timesteps, beta_start, beta_end))
 
 
 @dataclass

@@ -28,7 +28,10 @@ class VelocityNet(nn.Module):
 
     def __new__(cls, *args: Any, **kwargs: Any):
         obj = super().__new__(cls)
-        bound = inspect.signature(cls.__init__).bind(obj, *args, **kwargs)
+        try:
+            bound = inspect.signature(cls.__init__).bind(obj, *args, **kwargs)
+        except TypeError:  # copy/pickle reconstruct with no arguments; the copied __dict__ brings _gf_init_args
+            return obj
         bound.apply_defaults()
         params = inspect.signature(cls.__init__).parameters
         init_args: dict[str, Any] = {}

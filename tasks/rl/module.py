@@ -1,0 +1,254 @@
+"""Return-conditioned planners: a state-sequence model (flow or diffusion) trained jointly with an inverse dynamics model.
+
+One ``gf fit`` writes everything ``gf evaluate --task rl`` needs into the checkpoint:
+
+* the sequence model ``p(s_t..s_{t+H-1} | s_t, g)`` -- :class:`FlowPlanner` (a :class:`gf.module.GuidedFlowModule`)
+  or :class:`DiffusionPlanner` (a :class:`gf.diffusion.DiffusionModule`, Decision Diffuser's baseline) -- trained
+  with the current state ``s_t`` held as a known coordinate (set to its value in ``x_t`` and left out of the
+  loss), as ``algo:sampling_rl`` samples, and the return ``g`` dropped per sample with ``p_uncond`` (0.25);
+* the inverse dynamics model ``a_t = f(s_t, s_{t+1})`` (:class:`tasks.rl.idm.InverseDynamics`), trained in the
+  same step on the window's consecutive valid pairs, as Decision Diffuser does; the weights with the best
+  validation loss are kept (``app:expr_details``) in ``checkpoint["gf_rl"]["idm_best"]``;
+* the dataset's metadata (state normalizer, reward scale, env id, horizon, discount, the dataset's own return)
+  from :meth:`datamodules.d4rl.D4RLDataModule.metadata`, in ``checkpoint["gf_rl"]["meta"]``.
+
+The total loss is ``plan loss + IDM loss``; the two have disjoint parameters, so with one Adam (one parameter
+group each, the IDM's at ``idm_lr``) each part trains as if alone.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any, Sequence
+
+import torch
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from torch import Tensor, nn
+
+from gf.diffusion import DiffusionModule
+from gf.module import GuidedFlowModule
+from gf.paths import Scheduler
+from gf.solvers import Known
+from tasks.rl.idm import InverseDynamics
+
+__all__ = ["PlannerParts", "FlowPlanner", "DiffusionPlanner", "first_state_known"]
+
+
+def first_state_known(states: Tensor) -> Known:
+    """``Known`` holding the first state of every sequence ``(B, H, D)`` at its value (``algo:sampling_rl``)."""
+    mask = torch.zeros((1, states.shape[1], states.shape[2]), dtype=torch.bool, device=states.device)
+    mask[:, 0] = True
+    return Known(mask=mask, values=states)
+
+
+class PlannerParts:
+    """The inverse dynamics model, the dataset metadata and the joint training step of both planners."""
+
+    def _init_planner(self, obs_dim: int, act_dim: int, idm_hidden: int, idm_dropout: float, idm_lr: float,
+                      idm_pairs_per_window: int | None) -> None:
+        if idm_pairs_per_window is not None and idm_pairs_per_window < 1:
+            raise ValueError(f"idm_pairs_per_window must be >= 1 or None (all pairs), got {idm_pairs_per_window}")
+        self.idm = InverseDynamics(obs_dim, act_dim, idm_hidden, idm_dropout)
+        self.idm_lr = float(idm_lr)
+        self.idm_pairs_per_window = idm_pairs_per_window
+        self.rl_meta: dict[str, Any] = {}
+        self.idm_best: dict[str, Tensor] | None = None
+        self.idm_best_loss = math.inf
+        self._idm_val: list[float] = [0.0, 0.0]
+        self._idm_snapshot: dict[str, Tensor] | None = None
+
+    # --- batches -------------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _read(batch: Any) -> dict[str, Tensor]:
+        if not isinstance(batch, dict) or not {"x", "cond", "actions", "mask"} <= set(batch):
+            got = sorted(batch) if isinstance(batch, dict) else type(batch).__name__
+            raise KeyError(f"a planner batch is a dict with x, cond, actions and mask (datamodules.d4rl); got {got}")
+        return batch
+
+    def idm_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """``mean ||f(s_k, s_{k+1}) - a_k||^2`` over the window's pairs whose both steps are valid (not padding).
+
+        In training, ``idm_pairs_per_window`` random pairs per window when set; in evaluation always all pairs.
+        """
+        x, a, m = batch["x"], batch["actions"], batch["mask"]
+        s, s_next, act, valid = x[:, :-1], x[:, 1:], a[:, :-1], m[:, :-1] & m[:, 1:]
+        k = self.idm_pairs_per_window
+        if self.training and k is not None and k < s.shape[1]:  # k random pairs per window instead of all H - 1
+            idx = torch.randint(0, s.shape[1], (s.shape[0], k), device=x.device)
+            pick = lambda v: torch.gather(v, 1, idx[..., None].expand(-1, -1, v.shape[-1]))  # noqa: E731
+            s, s_next, act = pick(s), pick(s_next), pick(act)
+            valid = torch.gather(valid, 1, idx)
+        if not bool(valid.any()):
+            return x.new_zeros(())
+        pred = self.idm(s[valid], s_next[valid])
+        return torch.mean((pred - act[valid]) ** 2)
+
+    def training_step(self, batch: Any, batch_idx: int) -> Tensor:
+        b = self._read(batch)
+        x1 = b["x"]
+        self._record_shape(x1)
+        plan = self.loss(x1, b["cond"], known=first_state_known(x1))
+        idm = self.idm_loss(b)
+        n = x1.shape[0]
+        self.log("train/loss", plan, prog_bar=True, batch_size=n)
+        self.log("train/idm_loss", idm, prog_bar=True, batch_size=n)
+        return plan + idm
+
+    def _eval_losses(self, batch: Any, batch_idx: int) -> tuple[Tensor, Tensor, int]:
+        b = self._read(batch)
+        x1 = b["x"]
+        g = torch.Generator(device=x1.device).manual_seed(1234 + batch_idx)
+        return self.loss(x1, b["cond"], generator=g, known=first_state_known(x1)), self.idm_loss(b), x1.shape[0]
+
+    def validation_step(self, batch: Any, batch_idx: int) -> Tensor:
+        if batch_idx == 0:  # the weights validated now (the EMA ones when EMAWeightAveraging swapped them in)
+            self._idm_snapshot = {k: v.detach().clone() for k, v in self.idm.state_dict().items()}
+            self._idm_val = [0.0, 0.0]
+        plan, idm, n = self._eval_losses(batch, batch_idx)
+        self._idm_val[0] += float(idm) * n
+        self._idm_val[1] += n
+        self.log("val/loss", plan, prog_bar=True, batch_size=n, sync_dist=True)
+        self.log("val/idm_loss", idm, prog_bar=True, batch_size=n, sync_dist=True)
+        return plan
+
+    def on_validation_epoch_end(self) -> None:
+        if self.trainer.sanity_checking or not self._idm_val[1] or self._idm_snapshot is None:
+            return
+        loss = self._idm_val[0] / self._idm_val[1]
+        if self.trainer.world_size > 1:  # the same choice on every rank
+            loss = float(self.trainer.strategy.reduce(torch.tensor(loss, device=self.device), reduce_op="mean"))
+        if loss < self.idm_best_loss:
+            self.idm_best_loss, self.idm_best = loss, self._idm_snapshot
+        self.log("val/idm_best_loss", self.idm_best_loss, sync_dist=False)
+
+    def test_step(self, batch: Any, batch_idx: int) -> Tensor:
+        plan, idm, n = self._eval_losses(batch, batch_idx)
+        self.log("test/loss", plan, batch_size=n, sync_dist=True)
+        self.log("test/idm_loss", idm, batch_size=n, sync_dist=True)
+        return plan
+
+    def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
+        """Plans from the batch windows' first states and returns (``gf predict``), the module's sample defaults."""
+        b = self._read(batch)
+        plans = self.sample(cond=b["cond"], known=first_state_known(b["x"]))
+        return {"samples": plans, "cond": b["cond"], "nfe": self.last_nfe}
+
+    def configure_optimizers(self):
+        groups = [{"params": list(self.net.parameters())}, {"params": list(self.idm.parameters()), "lr": self.idm_lr}]
+        opt = torch.optim.Adam(groups, lr=1e-4) if self.optimizer_factory is None else self.optimizer_factory(groups)
+        if self.lr_scheduler_factory is None:
+            return opt
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": self.lr_scheduler_factory(opt), "interval": "step"}}
+
+    # --- dataset metadata and the best IDM in the checkpoint -----------------------------------------------------
+
+    def on_fit_start(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None and hasattr(dm, "metadata"):
+            self.rl_meta = dm.metadata()
+            self._check_meta(self.rl_meta, source=type(dm).__name__)
+
+    def _check_meta(self, meta: dict[str, Any], source: str) -> None:
+        net = self.net
+        checks = [("obs_dim", self.idm.obs_dim, "model.init_args.obs_dim"),
+                  ("act_dim", self.idm.act_dim, "model.init_args.act_dim")]
+        if hasattr(net, "transition_dim"):
+            checks.append(("obs_dim", net.transition_dim, "model.init_args.net.init_args.transition_dim"))
+        if hasattr(net, "horizon"):
+            checks.append(("horizon", net.horizon, "model.init_args.net.init_args.horizon"))
+        for key, have, option in checks:
+            if key in meta and int(meta[key]) != int(have):
+                raise ValueError(f"{source}: the data has {key} = {meta[key]} but {option} = {have}; set them equal")
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_save_checkpoint(checkpoint)
+        checkpoint["gf_rl"] = {"meta": self.rl_meta, "idm_best": self.idm_best,
+                               "idm_best_loss": self.idm_best_loss}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_load_checkpoint(checkpoint)
+        rl = checkpoint.get("gf_rl") or {}
+        self.rl_meta = dict(rl.get("meta") or {})
+        self.idm_best = rl.get("idm_best")
+        self.idm_best_loss = float(rl.get("idm_best_loss", math.inf))
+
+    def inverse_dynamics(self) -> InverseDynamics:
+        """The IDM for acting, in eval mode: the best-validation weights when validation ran, else the current ones."""
+        idm = self.idm
+        if self.idm_best is not None:
+            idm = copy.deepcopy(self.idm)
+            idm.load_state_dict(self.idm_best)
+        return idm.eval()
+
+
+class FlowPlanner(PlannerParts, GuidedFlowModule):
+    """A guided-flow planner (``sec:rl``): the paper's method. Defaults follow ``app:expr_details``.
+
+    Args (beyond :class:`gf.module.GuidedFlowModule`'s):
+        obs_dim, act_dim: the environment's state and action sizes (checked against the data).
+        idm_hidden, idm_dropout, idm_lr: the inverse dynamics MLP (1024 units, dropout 0.1, Adam 1e-4).
+        idm_pairs_per_window: train the IDM on this many random consecutive pairs of each window (``None``: all
+            ``H - 1``, as Decision Diffuser; on a CPU the IDM on all pairs costs twice the planner's step).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        obs_dim: int,
+        act_dim: int,
+        scheduler: Scheduler | None = None,
+        p_uncond: float = 0.25,
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        data_shape: Sequence[int] | None = None,
+        sample_guidance: float | str = 1.5,
+        sample_steps: int = 10,
+        sample_solver: str = "euler",
+        idm_hidden: int = 1024,
+        idm_dropout: float = 0.1,
+        idm_lr: float = 1e-4,
+        idm_pairs_per_window: int | None = None,
+    ) -> None:
+        super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
+                         lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
+                         sample_steps=sample_steps, sample_solver=sample_solver)
+        self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
+
+
+class DiffusionPlanner(PlannerParts, DiffusionModule):
+    """Decision Diffuser's planner: the same net predicting noise under a 200-step cosine DDPM schedule.
+
+    Pass ``scheduler: gf.paths.CosineDiffusionScheduler`` (the configs do); sampling defaults to ancestral DDPM
+    over all its steps at temperature 0.5.
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        obs_dim: int,
+        act_dim: int,
+        scheduler: Scheduler | None = None,
+        p_uncond: float = 0.25,
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        data_shape: Sequence[int] | None = None,
+        sample_guidance: float | str = 2.0,
+        sample_steps: int = 200,
+        sample_solver: str = "ddpm",
+        temperature: float = 0.5,
+        clip_x1: float | None = None,
+        ode_t_max: float = 1.0 - 1e-4,
+        prediction: str = "epsilon",
+        ddim_eps: str | None = None,
+        idm_hidden: int = 1024,
+        idm_dropout: float = 0.1,
+        idm_lr: float = 1e-4,
+        idm_pairs_per_window: int | None = None,
+    ) -> None:
+        super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
+                         lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
+                         sample_steps=sample_steps, sample_solver=sample_solver, temperature=temperature,
+                         clip_x1=clip_x1, ode_t_max=ode_t_max, prediction=prediction, ddim_eps=ddim_eps)
+        self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)

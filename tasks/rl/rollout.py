@@ -1,0 +1,88 @@
+"""Rollouts of a planner in a gymnasium vector env: N episodes in parallel, one batched plan per step.
+
+Every reward is counted, the terminal step's included; an episode ends at termination or truncation (the
+env's time limit, 1000 steps for the MuJoCo locomotion tasks) and its environment then stops taking part in
+planning (gymnasium's vector envs refuse to step a finished sub-env without autoreset, so it is restarted and
+ignored). Episode ``i`` is seeded with ``seed + i``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm.auto import tqdm
+
+__all__ = ["RolloutResult", "make_envs", "rollout"]
+
+
+@dataclass
+class RolloutResult:
+    """Raw returns and lengths of the episodes, and the wall time of the whole rollout."""
+
+    returns: np.ndarray
+    lengths: np.ndarray
+    seconds: float
+
+    @property
+    def env_steps_per_s(self) -> float:
+        return float(self.lengths.sum() / self.seconds) if self.seconds > 0 else float("nan")
+
+
+def make_envs(env_id: str, num_envs: int, max_episode_steps: int | None = None):
+    """A synchronous gymnasium vector env without autoreset (finished episodes stay finished)."""
+    try:
+        import gymnasium as gym
+    except ImportError as e:
+        raise ImportError("RL rollouts need gymnasium with MuJoCo: pip install -e '.[rl]'") from e
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+    try:
+        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
+                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **kwargs)
+    except gym.error.Error as e:
+        raise ValueError(f"--env {env_id!r}: gymnasium cannot make it ({e})") from None
+
+
+def rollout(planner_factory, env_id: str, episodes: int, seed: int = 0, max_episode_steps: int | None = None,
+            progress: bool | str = True) -> tuple[RolloutResult, object]:
+    """Run ``episodes`` episodes with the planner ``planner_factory(num_envs, action_low, action_high)`` builds.
+
+    Returns the :class:`RolloutResult` and the planner (whose ``stats`` hold plan counts, NFE and timings).
+    """
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    envs = make_envs(env_id, episodes, max_episode_steps)
+    try:
+        space = envs.single_action_space
+        planner = planner_factory(episodes, space.low, space.high)
+        obs, _ = envs.reset(seed=[seed + i for i in range(episodes)])
+        live = np.ones(episodes, dtype=bool)
+        returns = np.zeros(episodes, dtype=np.float64)
+        lengths = np.zeros(episodes, dtype=np.int64)
+        actions = np.zeros((episodes, *space.shape), dtype=space.dtype)
+        bar = tqdm(total=episodes, desc=progress if isinstance(progress, str) else "episodes", unit="ep",
+                   disable=not progress, leave=False)
+        t0, step = time.perf_counter(), 0
+        while live.any():
+            ids = np.flatnonzero(live)
+            actions[:] = 0
+            actions[ids] = planner.act(obs[ids], ids, step)
+            obs, reward, terminated, truncated, _ = envs.step(actions)
+            returns[ids] += reward[ids]
+            lengths[ids] += 1
+            ended = terminated | truncated
+            done = ended & live
+            live &= ~done
+            step += 1
+            if ended.any() and live.any():
+                # without autoreset a finished sub-env may not be stepped again: restart it and ignore it from now
+                # on (its observations, actions and rewards no longer count)
+                obs, _ = envs.reset(options={"reset_mask": np.asarray(ended, dtype=np.bool_)})
+            if done.any():
+                bar.update(int(done.sum()))
+            bar.set_postfix(step=step, live=int(live.sum()))
+        bar.close()
+        return RolloutResult(returns=returns, lengths=lengths, seconds=time.perf_counter() - t0), planner
+    finally:
+        envs.close()
