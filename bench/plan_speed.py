@@ -1,7 +1,7 @@
 """Time per plan vs sampling steps K: guided flow (Euler, midpoint) vs the Decision Diffuser baseline (DDPM, DDIM).
 
     python bench/plan_speed.py [--batch 20] [--steps 1,2,5,10,20,50,100,200] [--repeats 5] [--threads 2]
-                               [--returns results/rl/hopper_medium_steps.json]
+                               [--returns results/rl/hopper_medium_steps_flow.json results/rl/hopper_medium_steps_diffusion.json]
 
 The setting of ``fig:locomotion_time_comparison``: a batch of 20 plans of H = 64 states of dimension 11, guided
 (w != 1, one batched 2B forward per NFE), the current state held fixed, under ``torch.inference_mode``. Nets:
@@ -9,7 +9,7 @@ the CPU configs' temporal U-Net (dim 32, mults 1,2,4) and Decision Diffuser's (d
 ``--dd-max-steps`` steps, it costs ~0.2-0.4 s per step here). Every time is the median of ``--repeats`` after a
 warm-up, all methods measured side by side in one run. Untrained weights: the cost does not depend on them.
 
-With ``--returns`` (the JSON of ``gf evaluate --task rl`` over the same K for each method) it also reports the
+With ``--returns`` (the JSON files of ``gf evaluate --task rl`` over the same K for each method) it also reports the
 speedup at equal return: the level is DDPM's return at its largest K minus one standard error; for each method
 the smallest K whose mean return reaches it; speedup = DDPM's ms per plan at its K / the method's at its K.
 
@@ -55,8 +55,8 @@ def build(kind: str, dim: int, mults, horizon: int, d: int):
     return DiffusionPlanner(net, d, 3, scheduler=CosineDiffusionScheduler(200), temperature=0.5).eval()
 
 
-def speedups(returns_path: str, ms: dict) -> list[dict]:
-    rows = json.loads(Path(returns_path).read_text())
+def speedups(returns_paths: list[str], ms: dict) -> list[dict]:
+    rows = [r for path in returns_paths for r in json.loads(Path(path).read_text())]
     by = {}
     for r in rows:
         key = ("diffusion" if r["method"] == "diffusion" else "flow", r["solver"])
@@ -86,7 +86,8 @@ def main() -> None:
     p.add_argument("--dd-max-steps", type=int, default=10, help="largest K timed with Decision Diffuser's net")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--returns", default=None, help="gf evaluate --task rl JSON over K, for the speedup at equal return")
+    p.add_argument("--returns", nargs="+", default=None,
+                   help="gf evaluate --task rl JSON files over K (flow and diffusion), for the speedup at equal return")
     p.add_argument("--out", default="bench/results/plan_speed")
     args = p.parse_args()
     torch.set_num_threads(args.threads)

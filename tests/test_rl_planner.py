@@ -116,7 +116,7 @@ def test_idm_loss_uses_valid_pairs_only_and_learns():
     m = tiny(idm_pairs_per_window=None)
     b = batch(valid=3)
     b["actions"][:, 3:] = 1e6  # padding: must not count
-    assert float(m.idm_loss(b)) < 1e3
+    assert float(m.idm_loss(b).detach()) < 1e3
     # a linear inverse dynamics is learned by the training step
     torch.manual_seed(0)
     W = torch.randn(2 * D, A)
@@ -234,3 +234,46 @@ def test_rollout_bad_env():
 
     with pytest.raises(ValueError, match="--env 'NoSuchEnv-v0'"):
         rollout(ZeroPlanner, "NoSuchEnv-v0", episodes=1)
+
+
+def _args(**kw):
+    import argparse
+
+    base = dict(rtg=[0.8], guidance=None, solver=None, steps=[10], noise_std=[1.0], temperature=None,
+                replan_every=1, warm_start=None)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_evaluation_cells_and_their_errors():
+    from tasks.rl.evaluate import DIFFUSION_GUIDANCE, FLOW_GUIDANCE, _cells
+
+    flow = list(_cells(_args(), False))
+    assert [c.guidance for c in flow] == FLOW_GUIDANCE and {c.solver for c in flow} == {"euler"}
+    sched = CosineDiffusionScheduler(200)
+    diff = list(_cells(_args(solver=["ddpm", "ddim"], temperature=[0.1, 0.5]), True, sched))
+    assert len(diff) == len(DIFFUSION_GUIDANCE) * 3  # ddpm x 2 temperatures + ddim
+    assert {(c.solver, c.temperature) for c in diff} == {("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None)}
+    with pytest.raises(ValueError, match="--solver ddpm needs a diffusion checkpoint"):
+        list(_cells(_args(solver=["ddpm"]), False))
+    with pytest.raises(ValueError, match="--temperature"):
+        list(_cells(_args(solver=["ddim"], temperature=[0.5]), True, sched))
+    with pytest.raises(ValueError, match="--steps 300"):
+        list(_cells(_args(solver=["ddpm"], steps=[300]), True, sched))
+    with pytest.raises(ValueError, match="unknown --solver"):
+        list(_cells(_args(solver=["rk9"]), False))
+
+
+def test_clipping_x1_bounds_diffusion_plans():
+    """The 200-step cosine schedule's first step (alpha 2.5e-4) amplifies eps errors; clip_x1 bounds the plan."""
+    m = tiny("diffusion")
+    m.scheduler = CosineDiffusionScheduler(200)
+    from gf.paths import AffineGaussianPath
+
+    m.path = AffineGaussianPath(m.scheduler)
+    s = torch.zeros(2, D)
+    with torch.no_grad():  # an untrained net's eps is far from the noise: an extreme case of a net's error
+        m.net.final[-1].bias.fill_(3.0)
+    loose = Planner(m, PlanSettings(steps=200, solver="ddpm", temperature=0.5), num_envs=2).plan(s)
+    m.clip_x1 = 5.0
+    tight = Planner(m, PlanSettings(steps=200, solver="ddpm", temperature=0.5), num_envs=2).plan(s)
+    assert float(loose.abs().max()) > 50 and float(tight.abs().max()) <= 5.0 + 1e-4

@@ -59,7 +59,12 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
       init_args:
         num_timesteps: 200
     prediction: epsilon
-    temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)"""
+    temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
+    # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
+    # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha multiplies
+    # the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized (|x| <= 12 in
+    # hopper-medium); 5 keeps all but the rarest values (README, "Offline RL").
+    clip_x1: 5.0"""
         sampler = """    sample_guidance: 2.0
     sample_steps: 200
     sample_solver: ddpm"""

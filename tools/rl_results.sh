@@ -7,6 +7,8 @@
 #   bash tools/rl_results.sh steps       # return vs K for flow euler/midpoint and DDPM/DDIM (fig:locomotion_diffusion_step_comparison)
 #   bash tools/rl_results.sh speed       # ms per plan vs K at batch 20 and the speedup at equal return (fig:locomotion_time_comparison)
 #   bash tools/rl_results.sh plan        # the plan figure (fig:hopper_traj)
+#   bash tools/rl_results.sh diffusion_v # the baseline trained with v-prediction (8k steps) at K = 5, 20, 200
+#   bash tools/rl_results.sh rtgnoise    # flow on hopper-medium: target return 0.5 / 0.9 x w 1 / 2 x noise std 0.1 / 1
 # EPISODES (default 20) episodes per cell; STEPS_REPLAN (default 4) replans every 4 env steps in the K ablation,
 # which on 2 CPU cores is what makes K = 200 affordable (the guidance table replans every step, as the paper).
 # Tables are written after every cell and --resume keeps the cells already computed. Outputs: results/rl/.
@@ -36,23 +38,50 @@ case "${1:-guidance}" in
         --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler --noise-std 1.0 \
         --out results/rl/hopper_${ds}_guidance$SUF --resume
     done
+    # the setting that the target-return / noise sweep (rtgnoise) found best: in-distribution target, nu = 0.1
+    $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5 --guidance 1.0,1.5,2.0,2.5,3.0 \
+      --steps 10 --solver euler --noise-std 0.1 --out results/rl/hopper_medium_guidance_nu01$SUF --resume
+    $GF evaluate --task rl --ckpt "$(run hopper_medium_replay_flow)" --episodes "$EP" --rtg 0.5 --guidance 1.0,2.0 \
+      --steps 10 --solver euler --noise-std 0.1 --out results/rl/hopper_medium_replay_guidance_nu01$SUF --resume
     ;;
   steps)
     K=${K:-1,2,5,10,20,50,100,200}
+    # (the diffusion cells below were run with K in decreasing order; the order does not change a cell)
     R=${STEPS_REPLAN:-4}
     $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.8 --guidance "${W_FLOW:-1.5}" \
-      --steps "$K" --solver euler,midpoint --noise-std 1.0 --replan-every "$R" \
-      --out results/rl/hopper_medium_steps$SUF --resume
+      --steps "$K" --solver euler --noise-std 1.0 --replan-every "$R" \
+      --out results/rl/hopper_medium_steps_flow$SUF --resume
+    # midpoint costs 2 NFE per step: up to K = 100 (200 NFE)
+    $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.8 --guidance "${W_FLOW:-1.5}" \
+      --steps "${K_MID:-1,2,5,10,20,50,100}" --solver midpoint --noise-std 1.0 --replan-every "$R" \
+      --out results/rl/hopper_medium_steps_flow$SUF --resume
     $GF evaluate --task rl --ckpt "$(run hopper_medium_diffusion)" --episodes "$EP" --rtg 0.8 --guidance "${W_DIFF:-2.0}" \
-      --steps "$K" --solver ddpm,ddim --temperature 0.5 --noise-std 1.0 --replan-every "$R" \
-      --out results/rl/hopper_medium_steps$SUF --resume
+      --steps "$K" --solver ddpm,ddim --temperature 0.5 --noise-std 1.0 --replan-every "$R" --clip-x1 5 \
+      --out results/rl/hopper_medium_steps_diffusion$SUF --resume
+    $PY tools/plot_rl_steps.py results/rl/hopper_medium_steps_flow$SUF.json results/rl/hopper_medium_steps_diffusion_v$SUF.json results/rl/hopper_medium_steps_diffusion_v_ddim$SUF.json \
+      results/rl/hopper_medium_steps_diffusion$SUF.json --out results/rl/hopper_medium_steps$SUF.png
+    ;;
+  diffusion_v)  # the baseline with v-prediction instead of eps (the parametrisation fix of the image baseline)
+    [ -f runs/d4rl/hopper_medium_diffusion_v_cpu/checkpoints/last.ckpt ] || $GF fit -c configs/d4rl/hopper_medium_diffusion_cpu.yaml \
+      --model.init_args.prediction v --trainer.default_root_dir runs/d4rl/hopper_medium_diffusion_v_cpu
+    $GF evaluate --task rl --ckpt runs/d4rl/hopper_medium_diffusion_v_cpu --episodes "$EP" --rtg 0.8 --guidance 2.0 \
+      --steps 20,5,1,2,10,50,100,200 --solver ddpm --temperature 0.5 --noise-std 1.0 --replan-every 4 --clip-x1 5 \
+      --out results/rl/hopper_medium_steps_diffusion_v --resume
+    $GF evaluate --task rl --ckpt runs/d4rl/hopper_medium_diffusion_v_cpu --episodes "$EP" --rtg 0.8 --guidance 2.0 \
+      --steps 20,5 --solver ddim --noise-std 1.0 --replan-every 4 --clip-x1 5 \
+      --out results/rl/hopper_medium_steps_diffusion_v_ddim --resume
     ;;
   speed)
-    $PY bench/plan_speed.py --batch 20 --returns results/rl/hopper_medium_steps$SUF.json --out bench/results/plan_speed
+    $PY bench/plan_speed.py --batch 20 --out bench/results/plan_speed \
+      --returns results/rl/hopper_medium_steps_flow$SUF.json results/rl/hopper_medium_steps_diffusion$SUF.json
+    ;;
+  rtgnoise)
+    $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5,0.9 --guidance 1.0,2.0 \
+      --steps 10 --solver euler --noise-std 0.1,1.0 --out results/rl/hopper_medium_rtg_noise$SUF --resume
     ;;
   plan)
     $PY tools/plot_plan.py --ckpt "$(run hopper_medium_flow)" --data data/d4rl/hopper-medium-s0.hdf5 \
       --rtg 0.8 --guidance 3.0 --out results/rl/hopper_plan.png
     ;;
-  *) echo "usage: $0 data|train|guidance|steps|speed|plan" >&2; exit 2 ;;
+  *) echo "usage: $0 data|train|guidance|steps|speed|plan|rtgnoise|diffusion_v" >&2; exit 2 ;;
 esac

@@ -48,6 +48,11 @@ model:
         num_timesteps: 200
     prediction: epsilon
     temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
+    # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
+    # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha multiplies
+    # the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized (|x| <= 12 in
+    # hopper-medium); 5 keeps all but the rarest values (README, "Offline RL").
+    clip_x1: 5.0
     net:
       class_path: gf.nets.TemporalUNet
       init_args:

@@ -123,7 +123,7 @@ def _cells(args, is_diffusion: bool, module_scheduler=None):
 def _key(row: dict) -> tuple:
     return tuple(str(row.get(k)) for k in ("checkpoint", "env", "episodes", "seed", "rtg", "guidance", "solver",
                                              "steps", "noise_std", "temperature", "replan_every", "warm_start",
-                                             "max_episode_steps", "ref_scores"))
+                                             "max_episode_steps", "ref_scores", "clip_x1"))  # prediction: by ckpt
 
 
 class RLTask(Task):
@@ -149,6 +149,9 @@ class RLTask(Task):
                             help="std nu of the starting noise N(0, nu^2 I) (the paper sweeps 0.1, 1)")
         parser.add_argument("--temperature", type=float_list, default=None,
                             help="ddpm: noise scale of ancestral steps (the paper sweeps 0.1, 0.25, 0.5; default 0.5)")
+        parser.add_argument("--clip-x1", type=float, default=None,
+                            help="diffusion: clip the predicted plan x1_hat to [-C, C] in ddpm/ddim steps (default: "
+                                 "the checkpoint's clip_x1; Decision Diffuser clips to its data range)")
         parser.add_argument("--replan-every", type=int, default=1, help="plan every k env steps (paper: 1)")
         parser.add_argument("--warm-start", type=float, default=None,
                             help="flow time t_w in (0, 1): start replans from the previous plan noised to t_w")
@@ -175,6 +178,10 @@ class RLTask(Task):
         if refs is None:
             raise SystemExit(f"gf evaluate --task rl: no {args.ref_scores} reference scores for {env_id}")
         is_diff = isinstance(module, DiffusionModule)
+        if args.clip_x1 is not None:
+            if not is_diff:
+                raise ValueError("--clip-x1 applies to diffusion checkpoints; this one is a flow")
+            module.clip_x1 = float(args.clip_x1)
         data_raw = dataset_return(meta)
         data_norm = (data_raw - refs[0]) / (refs[1] - refs[0])
         out = Path(args.out)
@@ -190,6 +197,7 @@ class RLTask(Task):
                 "solver": s.solver, "steps": s.steps, "noise_std": s.noise_std, "temperature": s.temperature,
                 "replan_every": s.replan_every, "warm_start": s.warm_start,
                 "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores,
+                "clip_x1": getattr(module, "clip_x1", None), "prediction": getattr(module, "prediction", "velocity"),
             }
             if _key(row) in done:
                 continue
