@@ -9,28 +9,17 @@ two-pass time / batched time (>1: batching is faster).
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
 from gf.guidance import guided_velocity
 from gf.nets import MLPVelocityNet
 from gf.results import format_table, write_table
+from timing import median_time  # bench/timing.py (the script's directory is on sys.path)
 
 
 def two_pass(net, t, x, y, w):
     return (1 - w) * net(t, x, None) + w * net(t, x, y)
-
-
-def timeit(fn, repeats):
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
 
 
 def main() -> None:
@@ -52,8 +41,8 @@ def main() -> None:
             # interleave the two variants so both see the same machine load
             tb, tt = [], []
             for _ in range(3):
-                tb.append(timeit(lambda: guided_velocity(net, t, x, y, 2.0), a.repeats))
-                tt.append(timeit(lambda: two_pass(net, t, x, y, 2.0), a.repeats))
+                tb.append(median_time(lambda: guided_velocity(net, t, x, y, 2.0), a.repeats))
+                tt.append(median_time(lambda: two_pass(net, t, x, y, 2.0), a.repeats))
             batched, twop = min(tb), min(tt)
             rows.append({"batch": b, "width": a.width, "threads": a.threads, "batched_ms": batched * 1e3,
                          "two_pass_ms": twop * 1e3, "ratio": twop / batched})

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 from pathlib import Path
 
 import torch
@@ -32,19 +31,9 @@ from gf.paths import CosineDiffusionScheduler
 from gf.plotting import _mpl
 from gf.results import format_table, write_table
 from tasks.rl.module import DiffusionPlanner, FlowPlanner, first_state_known
+from timing import median_time  # bench/timing.py (the script's directory is on sys.path)
 
 METHODS = (("flow", "euler"), ("flow", "midpoint"), ("diffusion", "ddpm"), ("diffusion", "ddim"))
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
 
 
 def build(kind: str, dim: int, mults, horizon: int, d: int):

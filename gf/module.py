@@ -287,11 +287,16 @@ class GuidedFlowModule(LightningModule):
         samples = self.sample(cond=cond, num_samples=x1.shape[0] if cond is None else None)
         return {"samples": samples, "cond": cond, "nfe": self.last_nfe}
 
+    def optimizer_param_groups(self):
+        """What the optimizer trains: all parameters here; subclasses may return parameter groups."""
+        return self.parameters()
+
     def configure_optimizers(self):
+        params = self.optimizer_param_groups()
         if self.optimizer_factory is None:
-            opt = torch.optim.Adam(self.parameters(), lr=1e-4)
+            opt = torch.optim.Adam(params, lr=1e-4)
         else:
-            opt = self.optimizer_factory(self.parameters())
+            opt = self.optimizer_factory(params)
         if self.lr_scheduler_factory is None:
             return opt
         return {"optimizer": opt, "lr_scheduler": {"scheduler": self.lr_scheduler_factory(opt), "interval": "step"}}

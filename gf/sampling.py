@@ -25,10 +25,15 @@ def default_device() -> torch.device:
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """``path`` itself for a file; for a directory its newest ``last*.ckpt`` (else newest ``*.ckpt``)."""
+    """``path`` itself for a file; for a directory its newest ``last*.ckpt`` (else newest ``*.ckpt``).
+
+    A run directory (``trainer.default_root_dir``) with no checkpoint of its own resolves through its ``checkpoints/``.
+    """
     path = Path(path)
     if path.is_file():
         return path
+    if path.is_dir() and not any(path.glob("*.ckpt")) and (path / "checkpoints").is_dir():
+        path = path / "checkpoints"
     if path.is_dir():
         for pattern in ("last*.ckpt", "*.ckpt"):
             found = sorted(path.glob(pattern), key=lambda p: p.stat().st_mtime)

@@ -25,8 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from datamodules.d4rl import D4RLDataModule  # noqa: E402
 from gf.parsing import guidance_list  # noqa: E402
 from gf.plotting import _mpl  # noqa: E402
-from gf.sampling import load_module  # noqa: E402
-from tasks.rl.evaluate import _resolve  # noqa: E402
+from gf.sampling import load_module, resolve_checkpoint  # noqa: E402
 from tasks.rl.module import first_state_known  # noqa: E402
 
 
@@ -43,7 +42,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default="results/rl/hopper_plan.png")
     args = p.parse_args(argv)
 
-    ckpt = _resolve(args.ckpt)
+    ckpt = resolve_checkpoint(args.ckpt)
     module = load_module(ckpt, device="cpu")
     meta = module.rl_meta
     horizon = int(meta["horizon"])

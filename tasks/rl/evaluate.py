@@ -62,8 +62,6 @@ def reference_scores(meta: dict, which: str) -> tuple[float, float] | None:
 def dataset_return(meta: dict) -> float:
     """The dataset's mean raw episode return recorded in the metadata (NaN when absent)."""
     v = meta.get("dataset_return")
-    if isinstance(v, dict):
-        v = v.get("complete", v.get("all"))
     return float(v) if v is not None else float("nan")
 
 
@@ -165,7 +163,7 @@ class RLTask(Task):
         parser.add_argument("--no-progress", action="store_true")
 
     def run(self, args: argparse.Namespace) -> list[dict]:
-        ckpt = _resolve(args.ckpt)
+        ckpt = resolve_checkpoint(args.ckpt)
         module = load_module(ckpt, device=args.device)
         meta = getattr(module, "rl_meta", None)
         if not meta:
@@ -223,9 +221,3 @@ class RLTask(Task):
             print(f"normalized with {args.ref_scores} reference scores {refs}; {V5_NOTE}")
         return rows
 
-
-def _resolve(path: str) -> Path:
-    p = Path(path)
-    if p.is_dir() and (p / "checkpoints").is_dir() and not any(p.glob("*.ckpt")):
-        p = p / "checkpoints"
-    return resolve_checkpoint(p)

@@ -135,12 +135,9 @@ class PlannerParts:
         plans = self.sample(cond=b["cond"], known=first_state_known(b["x"]))
         return {"samples": plans, "cond": b["cond"], "nfe": self.last_nfe}
 
-    def configure_optimizers(self):
-        groups = [{"params": list(self.net.parameters())}, {"params": list(self.idm.parameters()), "lr": self.idm_lr}]
-        opt = torch.optim.Adam(groups, lr=1e-4) if self.optimizer_factory is None else self.optimizer_factory(groups)
-        if self.lr_scheduler_factory is None:
-            return opt
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": self.lr_scheduler_factory(opt), "interval": "step"}}
+    def optimizer_param_groups(self):
+        """The plan net at the optimizer's rate and the IDM at ``idm_lr``."""
+        return [{"params": list(self.net.parameters())}, {"params": list(self.idm.parameters()), "lr": self.idm_lr}]
 
     # --- dataset metadata and the best IDM in the checkpoint -----------------------------------------------------
 

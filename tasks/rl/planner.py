@@ -146,5 +146,5 @@ class Planner:
         nxt = self.plans[ids, j + 1]
         a = self.idm(s, nxt)
         if self.low is not None:
-            a = torch.maximum(torch.minimum(a, self.high), self.low)
+            a = a.clamp(self.low, self.high)
         return a.cpu().numpy()

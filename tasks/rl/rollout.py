@@ -2,8 +2,8 @@
 
 Every reward is counted, the terminal step's included; an episode ends at termination or truncation (the
 env's time limit, 1000 steps for the MuJoCo locomotion tasks) and its environment then stops taking part in
-planning (gymnasium's vector envs refuse to step a finished sub-env without autoreset, so it is restarted and
-ignored). Episode ``i`` is seeded with ``seed + i``.
+planning: gymnasium's next-step autoreset restarts its sub-env, whose later steps are ignored. Episode ``i`` is
+seeded with ``seed + i``.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ class RolloutResult:
 
 
 def make_envs(env_id: str, num_envs: int, max_episode_steps: int | None = None):
-    """A synchronous gymnasium vector env without autoreset (finished episodes stay finished)."""
+    """A synchronous gymnasium vector env with next-step autoreset (the rollout ignores restarted sub-envs)."""
     try:
         import gymnasium as gym
     except ImportError as e:
@@ -39,7 +39,7 @@ def make_envs(env_id: str, num_envs: int, max_episode_steps: int | None = None):
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
     try:
         return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
-                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **kwargs)
+                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}, **kwargs)
     except gym.error.Error as e:
         raise ValueError(f"--env {env_id!r}: gymnasium cannot make it ({e})") from None
 
@@ -71,14 +71,9 @@ def rollout(planner_factory, env_id: str, episodes: int, seed: int = 0, max_epis
             obs, reward, terminated, truncated, _ = envs.step(actions)
             returns[ids] += reward[ids]
             lengths[ids] += 1
-            ended = terminated | truncated
-            done = ended & live
+            done = (terminated | truncated) & live
             live &= ~done
             step += 1
-            if ended.any() and live.any():
-                # without autoreset a finished sub-env may not be stepped again: restart it and ignore it from now
-                # on (its observations, actions and rewards no longer count)
-                obs, _ = envs.reset(options={"reset_mask": np.asarray(ended, dtype=np.bool_)})
             if done.any():
                 bar.update(int(done.sum()))
             bar.set_postfix(step=step, live=int(live.sum()))
