@@ -7,7 +7,8 @@
   ``class_path`` (any :class:`gf.module.GuidedFlowModule` subclass, any ``LightningDataModule``).
   A misspelled key is an error that names it. The resolved config is saved to the run's log
   directory, never over the config file.
-* ``gf sample --ckpt CKPT``: samples for several guidance weights -> a ``.pt``/``.npz`` file and a PNG.
+* ``gf sample --ckpt CKPT``: samples for several guidance weights -> a ``.pt``/``.npz`` file and a PNG;
+  ``gf sample --task NAME ...`` runs a task's own sampler (``--task tts --text "..." --out out.wav``).
 * ``gf evaluate --task NAME ...``: runs a task plugin (:mod:`gf.tasks`).
 """
 
@@ -68,7 +69,39 @@ def sample_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _task_for(prog: str, argv: Sequence[str]):
+    """``(task class, remaining argv)`` when ``argv`` names ``--task``, else ``(None, argv)``."""
+    from gf.tasks import get_task
+
+    pre = argparse.ArgumentParser(prog=prog, add_help=False)
+    pre.add_argument("--task", default=None)
+    known, rest = pre.parse_known_args(argv)
+    if known.task is None:
+        return None, list(argv)
+    try:
+        return get_task(known.task), rest
+    except KeyError as e:
+        sys.exit(f"{prog}: {e.args[0]}")
+
+
+def _run_task(prog: str, task_cls, fn, args):
+    try:
+        return fn(args)
+    except (ValueError, KeyError, FileNotFoundError, ImportError) as e:
+        if os.environ.get("GF_DEBUG"):
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        sys.exit(f"{prog} --task {task_cls.name}: {msg}  (GF_DEBUG=1 shows the traceback)")
+
+
 def sample_main(argv: Sequence[str]) -> dict:
+    task_cls, rest = _task_for("gf sample", argv)
+    if task_cls is not None:  # a task's own sampler, e.g. gf sample --task tts --text "..."
+        if not task_cls.has_sample():
+            sys.exit(f"gf sample: task {task_cls.name!r} has no sampler of its own; use gf sample --ckpt CKPT")
+        parser = argparse.ArgumentParser(prog=f"gf sample --task {task_cls.name}", description=task_cls.description)
+        task_cls.add_sample_arguments(parser)
+        return _run_task("gf sample", task_cls, task_cls().sample, parser.parse_args(rest))
     import torch
 
     from gf.plotting import plot_samples
@@ -98,34 +131,22 @@ def sample_main(argv: Sequence[str]) -> dict:
 
 
 def evaluate_main(argv: Sequence[str]):
-    from gf.tasks import get_task, known_tasks
+    from gf.tasks import known_tasks
 
-    pre = argparse.ArgumentParser(prog="gf evaluate", add_help=False)
-    pre.add_argument("--task", default=None)
-    known, rest = pre.parse_known_args(argv)
-    if known.task is None:
+    task_cls, rest = _task_for("gf evaluate", argv)
+    if task_cls is None:
         names = ", ".join(known_tasks()) or "(none installed)"
         sys.exit(f"gf evaluate: --task is required; known tasks: {names}")
-    try:
-        task_cls = get_task(known.task)
-    except KeyError as e:
-        sys.exit(f"gf evaluate: {e.args[0]}")
-    parser = argparse.ArgumentParser(prog=f"gf evaluate --task {known.task}", description=task_cls.description)
+    parser = argparse.ArgumentParser(prog=f"gf evaluate --task {task_cls.name}", description=task_cls.description)
     task_cls.add_arguments(parser)
-    args = parser.parse_args(rest)
-    try:
-        return task_cls().run(args)
-    except (ValueError, KeyError, FileNotFoundError, ImportError) as e:
-        if os.environ.get("GF_DEBUG"):
-            raise
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        sys.exit(f"gf evaluate --task {known.task}: {msg}  (GF_DEBUG=1 shows the traceback)")
+    return _run_task("gf evaluate", task_cls, task_cls().run, parser.parse_args(rest))
 
 
 USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...
 
   gf fit -c CONFIG [--key value ...]      train (LightningCLI; also validate, test, predict)
   gf sample --ckpt CKPT [--guidance ...]  samples at several guidance weights -> .pt/.npz + PNG
+  gf sample --task NAME [...]             a task's own sampler (tts: --text "..." -> out.wav)
   gf evaluate --task NAME [...]           run a task's evaluation (known: {tasks})
 
   gf fit --help, gf sample --help, gf evaluate --task NAME --help for the options."""

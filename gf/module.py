@@ -63,8 +63,11 @@ def _class_spec(obj: Any) -> dict[str, Any] | None:
     if hasattr(obj, "_gf_init_args"):
         args = {}
         for k, v in obj._gf_init_args.items():
-            spec = _class_spec(v) if not isinstance(v, (int, float, str, bool, type(None), list, tuple, dict)) else v
-            if spec is None:
+            if isinstance(v, (int, float, str, bool, type(None), list, tuple, dict)):
+                args[k] = v
+                continue
+            spec = _class_spec(v)
+            if spec is None:  # an argument that cannot be recorded (None values are recorded as None)
                 return None
             args[k] = spec
         return {"class_path": path, "init_args": args}
@@ -214,13 +217,16 @@ class GuidedFlowModule(LightningModule):
     # --- training ----------------------------------------------------------------------------------------------
 
     def loss(self, x1: Tensor, cond: Any, generator: torch.Generator | None = None,
-             known: Known | tuple[Tensor, Tensor] | None = None) -> Tensor:
+             known: Known | tuple[Tensor, Tensor] | None = None, loss_mask: Tensor | None = None) -> Tensor:
         """The CFM loss of ``e:cfm_loss`` on a batch (one ``t``, ``x0`` and dropout draw per sample).
 
         ``known`` (a :class:`gf.solvers.Known`, as at sampling) conditions on given coordinates the way
         ``algo:sampling_rl`` samples: they are set to their values in ``x_t`` and left out of the loss
-        (the RL planner's current state, a TTS prompt). A scheduler with ``discrete = True``
-        (:class:`gf.paths.DiscreteScheduler`) draws ``t`` from its diffusion steps instead of ``U[0, 1]``.
+        (the RL planner's current state). ``loss_mask`` (bool, broadcastable to ``x1``) restricts the loss to
+        the coordinates where it is true without touching ``x_t``: Voicebox-style infilling, whose context is
+        part of ``cond`` and whose loss counts only the masked, non-padded frames. A scheduler with
+        ``discrete = True`` (:class:`gf.paths.DiscreteScheduler`) draws ``t`` from its diffusion steps instead
+        of ``U[0, 1]``.
         """
         b = x1.shape[0]
         if getattr(self.scheduler, "discrete", False):
@@ -234,18 +240,24 @@ class GuidedFlowModule(LightningModule):
         if known is not None:
             ps.x_t = known.apply(ps.x_t)
         pred = call_net(self.net, t, ps.x_t, cond, null_mask if cond is not None else None)
-        return self.regression_loss(pred, ps, known)
+        return self.regression_loss(pred, ps, known, loss_mask)
 
     def regression_target(self, ps) -> Tensor:
         """The regression target: the conditional velocity ``dx_t``."""
         return ps.dx_t
 
-    def regression_loss(self, pred: Tensor, ps, known: Known | None = None) -> Tensor:
-        """``mean ||pred - target||^2`` (velocity regression here), over the coordinates not in ``known``."""
+    def regression_loss(self, pred: Tensor, ps, known: Known | None = None, loss_mask: Tensor | None = None) -> Tensor:
+        """``mean ||pred - target||^2`` (velocity regression here) over the coordinates not in ``known`` and in
+        ``loss_mask`` (all when both are ``None``)."""
         err = (pred - self.regression_target(ps)) ** 2
-        if known is None:
+        if known is None and loss_mask is None:
             return torch.mean(err)
-        free = (~known.mask).expand_as(err).to(err.dtype)
+        free = torch.ones((), dtype=torch.bool, device=err.device)
+        if known is not None:
+            free = free & ~known.mask
+        if loss_mask is not None:
+            free = free & loss_mask.to(device=err.device, dtype=torch.bool)
+        free = free.expand_as(err).to(err.dtype)
         return (err * free).sum() / free.sum().clamp(min=1.0)
 
     def on_train_start(self) -> None:

@@ -33,6 +33,19 @@ class Task(ABC):
     def run(self, args: argparse.Namespace) -> Any:
         """Evaluate and write results; return them (e.g. a list of table rows)."""
 
+    #: whether the task has its own ``gf sample --task NAME`` (set by overriding :meth:`sample`)
+    @classmethod
+    def has_sample(cls) -> bool:
+        return cls.sample is not Task.sample
+
+    @classmethod
+    def add_sample_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Add the options of ``gf sample --task NAME`` to ``parser``."""
+
+    def sample(self, args: argparse.Namespace) -> Any:
+        """``gf sample --task NAME``: make samples for a person to look at or listen to (optional)."""
+        raise NotImplementedError(f"task {self.name!r} has no 'gf sample --task' command")
+
 
 def register_task(name: str):
     """Class decorator registering a :class:`Task` under ``name``."""
@@ -71,5 +84,7 @@ def get_task(name: str) -> type[Task]:
         raise KeyError(f"unknown task {name!r}; known tasks: {known}")
     if not (isinstance(cls, type) and issubclass(cls, Task)):
         raise TypeError(f"task {name!r} resolves to {cls!r}, which is not a gf.tasks.Task subclass")
+    if not cls.name:
+        cls.name = name
     _REGISTRY.setdefault(name, cls)
     return cls

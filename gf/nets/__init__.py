@@ -5,5 +5,6 @@ from gf.nets.embeddings import ClassEmbedding, SinusoidalTimeEmbedding, VectorEm
 from gf.nets.mlp import MLPVelocityNet
 from gf.nets.temporal_unet import TemporalUNet
 from gf.nets.unet import ADMUNet
+from gf.nets.voicebox import VoiceboxNet
 
-__all__ = ["ADMUNet", "TemporalUNet", "VelocityNet", "ClassEmbedding", "SinusoidalTimeEmbedding", "VectorEmbedding", "MLPVelocityNet"]
+__all__ = ["ADMUNet", "TemporalUNet", "VelocityNet", "ClassEmbedding", "SinusoidalTimeEmbedding", "VectorEmbedding", "MLPVelocityNet", "VoiceboxNet"]

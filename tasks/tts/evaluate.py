@@ -1,0 +1,451 @@
+"""``gf evaluate --task tts``: WER of zero-shot TTS against the guidance weight (``tab:speech``), and ``gf sample``.
+
+For each guidance weight ``w`` (``w = 1``: unguided) and mode it synthesises held-out sentences of held-out speakers
+(the ``test`` split of the checkpoint's manifest, or ``--texts``), vocodes them, transcribes them with the ASR judge
+(Whisper tiny.en, :mod:`tasks.tts.asr`) and reports the corpus word error rate:
+
+* ``continuation``: the prompt is the first ``--prompt-seconds`` of the utterance, cut at the last word boundary
+  before it; the model speaks the rest of the text. Only the continuation (after the prompt) is transcribed and
+  scored, against the words after the cut.
+* ``text-only``: no prompt; the whole text is spoken (durations from the duration model in both modes).
+
+Every row carries the **floor**: the same utterances' ground-truth mels through the same vocoder and ASR (and
+``floor_raw``: the ground-truth audio with no vocoder). Also per row: NFE, the real-time factor (synthesis seconds
+/ generated audio seconds) without and with the vocoder, and, for continuation, the speaker similarity of the
+generated continuation to its own prompt versus another held-out speaker's prompt (:mod:`tasks.tts.similarity`),
+with the ground truth's as reference. Results: ``{out}.csv``/``{out}.json`` (after every weight), every utterance as
+``{out}_audio/w{w}/{i:04d}.wav`` with ``.txt`` (text, reference, transcript), ``{out}_mels.png`` and, for
+continuation, ``{out}_similarity.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gf.parsing import float_list
+from gf.results import format_table, write_table
+from gf.sampling import load_module, resolve_checkpoint
+from gf.solvers import FIXED_STEP_SOLVERS
+from gf.tasks import Task
+
+__all__ = ["TTSTask", "EvalItem", "build_items", "prompt_cut"]
+
+MODES = ("continuation", "text-only")
+
+
+@dataclass
+class EvalItem:
+    """One utterance to synthesise: the text phones, an optional prompt, and what ASR should hear."""
+
+    index: int
+    speaker: str
+    reference: str            # the words the generated part should say
+    text_phones: list[str]
+    prompt: Any = None        # tasks.tts.module.Prompt
+    prompt_audio_id: str | None = None
+    gt_audio: str | None = None   # ground-truth wav (None for --texts)
+    gt_start_frame: int = 0   # where the scored part of the ground truth starts (the prompt's end)
+    voice: str = ""           # the speaker's voice (the "voice" field, else the speaker id): similarity baseline
+
+
+def prompt_cut(words: list[tuple[str, float, float]], seconds: float) -> int:
+    """The number of words in the prompt: the words that end by ``seconds`` (0 when none does)."""
+    return sum(1 for _, _, end in words if end <= seconds + 1e-6)
+
+
+def _frames_of(utt, frontend) -> tuple[torch.Tensor, list[int]]:
+    from datamodules.audio import load_audio
+    from datamodules.mel import align_to_frames
+
+    wav = load_audio(utt.audio, frontend.sample_rate)
+    mel = frontend.mel(wav)
+    dur = align_to_frames(utt.phones, mel.shape[0], frontend)
+    return mel, [int(d) for d in dur]
+
+
+def build_items(module, utts: list, mode: str, prompt_seconds: float, texts: list[str] | None = None,
+                phonemize=None) -> tuple[list[EvalItem], list[str]]:
+    """The evaluation items of ``mode`` and the reasons utterances were left out (reported, never silent)."""
+    from tasks.tts.module import Prompt
+
+    fe = module.frontend
+    items, skipped = [], []
+    if texts is not None and phonemize is None:
+        from tasks.tts.espeak import phonemize
+    n = len(texts) if texts is not None else len(utts)
+    for i in range(n):
+        utt = utts[i % len(utts)]
+        if mode == "text-only":
+            if texts is not None:
+                items.append(EvalItem(i, utt.speaker, texts[i], phonemize(texts[i])))
+            else:
+                items.append(EvalItem(i, utt.speaker, utt.text, [p for p, _, _ in utt.phones], gt_audio=utt.audio))
+            continue
+        if not utt.words:
+            skipped.append(f"{utt.id}: no word alignment (continuation needs 'words' in the manifest)")
+            continue
+        k = prompt_cut(utt.words, prompt_seconds)
+        if k == 0 or (texts is None and k >= len(utt.words)):
+            skipped.append(f"{utt.id}: no word boundary leaves both a prompt <= {prompt_seconds} s and words after it")
+            continue
+        cut_s = utt.words[k - 1][2]
+        mel, dur = _frames_of(utt, fe)
+        bounds = np.cumsum([0] + dur)
+        # the first phone that starts at or after the word boundary: eSpeak's word events (and so word
+        # boundaries) come up to ~60 ms before the word's first phone, so the nearest boundary can be one phone early
+        j = next((i for i, (_, start, _) in enumerate(utt.phones) if start >= cut_s - 1e-4), len(utt.phones))
+        if j == 0 or j >= len(dur) or bounds[j] == 0:
+            skipped.append(f"{utt.id}: the prompt cut at {cut_s:.2f} s is not inside the phone alignment")
+            continue
+        tp = int(bounds[j])
+        ids = module.phone_ids([p for p, _, _ in utt.phones[:j]])
+        prompt = Prompt(mel=module.normalize(mel[:tp]), phone_ids=ids, durations=dur[:j])
+        if texts is not None:
+            items.append(EvalItem(i, utt.speaker, texts[i], phonemize(texts[i]), prompt, utt.id))
+        else:
+            rest = " ".join(w for w, _, _ in utt.words[k:])
+            items.append(EvalItem(i, utt.speaker, rest, [p for p, _, _ in utt.phones[j:]], prompt, utt.id,
+                                  gt_audio=utt.audio, gt_start_frame=tp))
+    voices = {u.speaker: str(u.extra.get("voice", u.speaker)) for u in utts}
+    for it in items:
+        it.voice = voices.get(it.speaker, it.speaker)
+    return items, skipped
+
+
+def prompt_durations(predicted: list[int], frames: int) -> list[int] | None:
+    """Durations in proportion to ``predicted`` that sum to ``frames``, each >= 1 (``None`` if frames < phones).
+
+    Boundaries are rounded cumulatively (``b_i = round(frames * cumsum(d)_i / sum(d))``), so rounding errors do not
+    pile up on the last phone; then each boundary is moved so that every phone keeps at least one frame.
+    """
+    n = len(predicted)
+    if n == 0 or frames < n:
+        return None
+    total = float(sum(max(d, 0) for d in predicted)) or float(n)
+    cum = np.cumsum([max(d, 0) if sum(predicted) > 0 else 1 for d in predicted])
+    b = [int(round(frames * c / total)) for c in cum]
+    b[-1] = frames
+    for i in range(n):  # at least one frame each, and room left for the phones after
+        lo = (b[i - 1] if i else 0) + 1
+        b[i] = min(max(b[i], lo), frames - (n - 1 - i))
+    return [b[0]] + [b[i] - b[i - 1] for i in range(1, n)]
+
+
+def load_tts_module(ckpt, device):
+    """The :class:`TTSFlowModule` of ``ckpt``, with its data metadata (a clear error otherwise)."""
+    from tasks.tts.module import TTSFlowModule
+
+    module = load_module(ckpt, device=device)
+    if not isinstance(module, TTSFlowModule):
+        raise ValueError(f"{ckpt} holds a {type(module).__name__}, not a tasks.tts.module.TTSFlowModule")
+    if module.tts_meta is None:
+        raise ValueError(f"{ckpt} has no TTS data metadata (checkpoint['gf_tts']['meta']): it was not written by "
+                         "gf fit with a MelDataModule")
+    return module
+
+
+def check_phones(module, phones: list[str], what: str, max_unknown: float = 0.2) -> list[int]:
+    """Ids of ``phones``; refuses a phone set the checkpoint does not know (more than ``max_unknown`` unknown)."""
+    vocab = module.vocab
+    unknown = [p for p in phones if p not in vocab]
+    if phones and len(unknown) > max_unknown * len(phones):
+        raise ValueError(f"{what}: {len(unknown)} of {len(phones)} phones ({sorted(set(unknown))[:8]}...) are not in the "
+                         "checkpoint's phone set; its phones do not come from the eSpeak NG English phonemizer that "
+                         "--texts / gf sample use, so give the phones its training data used")
+    return module.phone_ids(phones)
+
+
+def steps_for(nfe: int, solver: str) -> int:
+    if solver not in FIXED_STEP_SOLVERS:
+        raise ValueError(f"--solver must be a fixed-step solver {sorted(FIXED_STEP_SOLVERS)} so that --nfe is exact, "
+                         f"got {solver!r}")
+    stages = FIXED_STEP_SOLVERS[solver].stages
+    if nfe % stages:
+        raise ValueError(f"--nfe {nfe} is not a multiple of {solver}'s {stages} evaluations per step")
+    return nfe // stages
+
+
+def _save_wav(path: Path, wav: torch.Tensor, sr: int, text: dict) -> None:
+    from datamodules.audio import save_audio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_audio(path, wav, sr)
+    path.with_suffix(".txt").write_text(json.dumps(text, indent=1) + "\n")
+
+
+def _plot_mels(path: Path, panels: list[tuple[str, np.ndarray]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 1.6 * len(panels)), squeeze=False)
+    for ax, (title, m) in zip(axes[:, 0], panels):
+        ax.imshow(m.T, origin="lower", aspect="auto", cmap="magma")
+        ax.set_title(title, fontsize=8)
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_similarity(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ws = [r["w"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(ws, [r["sim_prompt"] for r in rows], "o-", label="generated vs its prompt")
+    ax.plot(ws, [r["sim_other"] for r in rows], "s--", label="generated vs another speaker's prompt")
+    if rows and rows[0].get("sim_gt_prompt") is not None:
+        ax.axhline(rows[0]["sim_gt_prompt"], color="k", lw=0.8, label="ground truth vs its prompt")
+        ax.axhline(rows[0]["sim_gt_other"], color="gray", lw=0.8, ls=":", label="ground truth vs another speaker")
+    ax.set_xlabel("guidance weight w (1 = unguided)")
+    ax.set_ylabel("cosine similarity of mel statistics")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+class TTSTask(Task):
+    name = "tts"
+    description = "Zero-shot TTS: WER vs guidance weight for continuation and text-only synthesis (tab:speech)."
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--ckpt", required=True, help="checkpoint of gf fit (a file, or a run / checkpoints dir)")
+        parser.add_argument("--mode", default="continuation", help="continuation, text-only, or both comma-separated")
+        parser.add_argument("--prompt-seconds", type=float, default=3.0, help="continuation prompt length (default 3)")
+        parser.add_argument("--guidance", type=float_list, default=[1.0, 1.4, 1.8, 2.2, 2.6, 3.0],
+                            help="guidance weights w (w = 1: unguided)")
+        parser.add_argument("--nfe", type=int, default=32, help="function evaluations per synthesis (default 32)")
+        parser.add_argument("--solver", default="midpoint", help="fixed-step solver (default midpoint)")
+        parser.add_argument("--manifest", default=None, help="manifest to take the test utterances from "
+                                                             "(default: the checkpoint's)")
+        parser.add_argument("--textgrid-dir", default=None, help="MFA TextGrids for a manifest without phones "
+                                                                 "(default: the checkpoint's)")
+        parser.add_argument("--split", default="test", help="manifest split to evaluate (default test: held-out "
+                                                            "speakers and sentences)")
+        parser.add_argument("--num-utterances", type=int, default=None, help="first N utterances (default all)")
+        parser.add_argument("--texts", default=None, help="a file of sentences (one a line) to speak instead; "
+                                                          "prompts come from the split's speakers")
+        parser.add_argument("--vocoder", default="griffinlim", help="griffinlim[:N_ITER] or a TorchScript vocoder path")
+        parser.add_argument("--batch-size", type=int, default=8)
+        parser.add_argument("--duration-scale", type=float, default=1.0, help="multiply predicted durations")
+        parser.add_argument("--seed", type=int, default=0, help="noise seed (the same noise for every w)")
+        parser.add_argument("--device", default=None)
+        parser.add_argument("--asr-threads", type=int, default=1)
+        parser.add_argument("--out", default=None, help="output prefix (default results/tts/{mode})")
+
+    # ----------------------------------------------------------------------------------------------- evaluate
+    def run(self, args: argparse.Namespace) -> list[dict]:
+        from datamodules.mel import read_manifest
+        from tasks.tts.asr import WhisperJudge
+        from tasks.tts.vocoder import load_vocoder
+
+        modes = [m.strip() for m in args.mode.split(",") if m.strip()]
+        bad = [m for m in modes if m not in MODES]
+        if bad or not modes:
+            raise ValueError(f"--mode must be among {MODES}, got {args.mode!r}")
+        steps = steps_for(args.nfe, args.solver)
+        ckpt = resolve_checkpoint(args.ckpt)
+        module = load_tts_module(ckpt, args.device)
+        meta = module._meta()
+        manifest = args.manifest or meta.get("manifest")
+        if not manifest:
+            raise ValueError(f"{ckpt} records no manifest; pass --manifest")
+        everything = read_manifest(manifest, textgrid_dir=args.textgrid_dir or meta.get("textgrid_dir"))
+        heldout = set(meta.get("speakers_test") or []) if args.split == "test" else set()
+        # the split's utterances; held-out speakers (the data module's heldout_speakers) are test speakers too
+        utts = [u for u in everything if u.split == args.split or u.speaker in heldout]
+        if not utts:
+            raise ValueError(f"{manifest}: no utterances in split {args.split!r} (nor of the checkpoint's test speakers)")
+        if args.num_utterances:
+            utts = utts[: args.num_utterances]
+        texts = None
+        if args.texts:
+            path = Path(args.texts)
+            if not path.is_file():
+                raise FileNotFoundError(f"--texts {args.texts}: no such file")
+            texts = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+            if not texts:
+                raise ValueError(f"--texts {args.texts}: no sentences")
+        vocoder = load_vocoder(args.vocoder, module.frontend)
+        judge = WhisperJudge(cpu_threads=args.asr_threads)
+        all_rows = []
+        for mode in modes:
+            out = Path(args.out if args.out and len(modes) == 1 else
+                       (f"{args.out}_{mode}" if args.out else f"results/tts/{mode}"))
+            all_rows += self._evaluate_mode(module, ckpt, utts, texts, mode, args, steps, vocoder, judge, out)
+        return all_rows
+
+    def _evaluate_mode(self, module, ckpt, utts, texts, mode, args, steps, vocoder, judge, out: Path) -> list[dict]:
+        from datamodules.audio import load_audio
+        from tasks.tts.asr import word_error_rate
+        from tasks.tts.similarity import speaker_similarity
+
+        fe = module.frontend
+        sr, hop = fe.sample_rate, fe.hop_length
+        items, skipped = build_items(module, utts, mode, args.prompt_seconds, texts)
+        if not items:
+            raise ValueError(f"no utterance can be evaluated in mode {mode!r}: " + "; ".join(skipped[:3]))
+        for s in skipped:
+            print(f"gf evaluate --task tts: left out {s}")
+        refs = [it.reference for it in items]
+
+        # the floor: ground truth -> the same vocoder -> the same ASR (and the raw audio with no vocoder)
+        floor = floor_raw = None
+        gt_mels: dict[int, torch.Tensor] = {}
+        if all(it.gt_audio for it in items):
+            hyp_v, hyp_r = [], []
+            for it in items:
+                wav = load_audio(it.gt_audio, sr)
+                mel = fe.mel(wav)
+                gt_mels[it.index] = mel
+                voc = vocoder(mel)
+                hyp_v.append(judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr))
+                hyp_r.append(judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr))
+            floor, floor_raw = word_error_rate(refs, hyp_v), word_error_rate(refs, hyp_r)
+        # another speaker's prompt for every continuation item (the similarity baseline)
+        others = {}
+        if mode == "continuation":
+            for it in items:
+                cand = [o for o in items if o.voice != it.voice]
+                others[it.index] = cand[it.index % len(cand)] if cand else None
+        sim_gt_p = sim_gt_o = None
+        if mode == "continuation" and gt_mels:
+            own, oth = [], []
+            for it in items:
+                g = module.normalize(gt_mels[it.index][it.gt_start_frame:])
+                own.append(speaker_similarity(g, it.prompt.mel))
+                if others[it.index] is not None:
+                    oth.append(speaker_similarity(g, others[it.index].prompt.mel))
+            sim_gt_p, sim_gt_o = float(np.mean(own)), (float(np.mean(oth)) if oth else None)
+
+        rows: list[dict] = []
+        panels: list[tuple[str, np.ndarray]] = []
+        show = items[: min(2, len(items))]
+        for it in show:
+            if it.index in gt_mels:
+                panels.append((f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", gt_mels[it.index].numpy()))
+        for w in args.guidance:
+            synth_s = voc_s = audio_s = 0.0
+            nfe = 0
+            hyps, sims_p, sims_o = [], [], []
+            for start in range(0, len(items), args.batch_size):
+                batch = items[start:start + args.batch_size]
+                g = torch.Generator().manual_seed(args.seed * 1_000_003 + start)
+                t0 = time.perf_counter()
+                res = module.synthesize([check_phones(module, it.text_phones, f"utterance {it.index}") for it in batch],
+                                        [it.prompt for it in batch], guidance=w, steps=steps, solver=args.solver,
+                                        generator=g, duration_scale=args.duration_scale)
+                if torch.cuda.is_available() and next(module.parameters()).is_cuda:
+                    torch.cuda.synchronize()
+                synth_s += time.perf_counter() - t0
+                nfe = res.nfe
+                for it, mel, tp in zip(batch, res.mels, res.prompt_frames):
+                    mel = mel.float().cpu()
+                    t1 = time.perf_counter()
+                    wav = vocoder(module.denormalize(mel))
+                    voc_s += time.perf_counter() - t1
+                    gen_wav = wav[tp * hop:]
+                    audio_s += (mel.shape[0] - tp) * hop / sr
+                    hyp = judge.transcribe(gen_wav.numpy(), sr)
+                    hyps.append(hyp)
+                    _save_wav(out.parent / f"{out.name}_audio" / f"w{w:g}" / f"{it.index:04d}.wav", wav, sr,
+                              {"text": it.reference, "transcript": hyp, "speaker": it.speaker, "mode": mode,
+                               "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": w, "nfe": nfe,
+                               "note": "the wav holds the prompt and the continuation; ASR scored the audio "
+                                       "after scored_from_seconds against 'text'"})
+                    if mode == "continuation":
+                        gen = mel[tp:]
+                        sims_p.append(speaker_similarity(gen, it.prompt.mel))
+                        if others[it.index] is not None:
+                            sims_o.append(speaker_similarity(gen, others[it.index].prompt.mel))
+                    if it in show:
+                        panels.append((f"w={w:g} {it.index}: {hyp[:70]}", module.denormalize(mel).numpy()))
+            row = {
+                "mode": mode, "w": w, "wer": word_error_rate(refs, hyps), "floor": floor, "floor_raw": floor_raw,
+                "n": len(items), "words": sum(len(r.split()) for r in refs), "nfe": nfe, "solver": args.solver,
+                "steps": steps, "rtf": synth_s / max(audio_s, 1e-9), "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
+                "sim_prompt": float(np.mean(sims_p)) if sims_p else None,
+                "sim_other": float(np.mean(sims_o)) if sims_o else None,
+                "sim_gt_prompt": sim_gt_p, "sim_gt_other": sim_gt_o,
+                "vocoder": args.vocoder, "checkpoint": str(ckpt), "skipped": len(skipped),
+                "prompt_seconds": args.prompt_seconds if mode == "continuation" else None,
+                "device": str(next(module.parameters()).device),
+            }
+            rows.append(row)
+            write_table(rows, out)
+            print(format_table([row], ["mode", "w", "wer", "floor", "nfe", "rtf", "rtf_vocoder", "sim_prompt",
+                                       "sim_other"]), flush=True)
+        _plot_mels(out.parent / f"{out.name}_mels.png", panels)
+        if mode == "continuation" and rows and rows[0]["sim_prompt"] is not None:
+            _plot_similarity(out.parent / f"{out.name}_similarity.png", rows)
+        print(format_table(rows, ["mode", "w", "wer", "floor", "floor_raw", "n", "nfe", "rtf", "rtf_vocoder",
+                                  "sim_prompt", "sim_other"]))
+        return rows
+
+    # ----------------------------------------------------------------------------------------------- gf sample
+    @classmethod
+    def add_sample_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--ckpt", required=True, help="checkpoint of gf fit (a file, or a run / checkpoints dir)")
+        parser.add_argument("--text", required=True, help="what to say")
+        parser.add_argument("--prompt", default=None, help="a wav of the voice to continue (zero-shot)")
+        parser.add_argument("--prompt-text", default=None, help="the prompt's transcript (needed with --prompt)")
+        parser.add_argument("--guidance", type=float, default=None, help="w (default: the module's sample_guidance)")
+        parser.add_argument("--nfe", type=int, default=32)
+        parser.add_argument("--solver", default="midpoint")
+        parser.add_argument("--vocoder", default="griffinlim")
+        parser.add_argument("--duration-scale", type=float, default=1.0)
+        parser.add_argument("--seed", type=int, default=0)
+        parser.add_argument("--device", default=None)
+        parser.add_argument("--out", default="out.wav", help="output wav (default out.wav); the mel goes next to it")
+
+    def sample(self, args: argparse.Namespace) -> dict:
+        from datamodules.audio import load_audio
+        from tasks.tts.espeak import phonemize
+        from tasks.tts.module import Prompt
+        from tasks.tts.vocoder import load_vocoder
+
+        steps = steps_for(args.nfe, args.solver)
+        ckpt = resolve_checkpoint(args.ckpt)
+        module = load_tts_module(ckpt, args.device)
+        fe = module.frontend
+        vocoder = load_vocoder(args.vocoder, fe)
+        prompt = None
+        if args.prompt is not None:
+            if not args.prompt_text:
+                raise ValueError("--prompt needs --prompt-text (the prompt's transcript, to align its phones)")
+            mel = fe.mel(load_audio(args.prompt, fe.sample_rate))
+            phones = check_phones(module, phonemize(args.prompt_text), "--prompt-text")
+            dur = prompt_durations(module.predict_durations([phones])[0], mel.shape[0])
+            if dur is None:
+                raise ValueError(f"--prompt {args.prompt}: {mel.shape[0]} frames are too few for the "
+                                 f"{len(phones)} phones of --prompt-text")
+            prompt = Prompt(mel=module.normalize(mel), phone_ids=phones, durations=dur)
+        g = torch.Generator().manual_seed(args.seed)
+        t0 = time.perf_counter()
+        res = module.synthesize([check_phones(module, phonemize(args.text), "--text")], [prompt], guidance=args.guidance,
+                                steps=steps, solver=args.solver, generator=g, duration_scale=args.duration_scale)
+        synth = time.perf_counter() - t0
+        mel = module.denormalize(res.mels[0].float().cpu())
+        wav = vocoder(mel)[res.prompt_frames[0] * fe.hop_length:]
+        out = Path(args.out)
+        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": args.guidance, "nfe": res.nfe})
+        _plot_mels(out.with_suffix(".png"), [(args.text[:80], mel.numpy())])
+        summary = {"wav": str(out), "seconds": round(len(wav) / fe.sample_rate, 3), "nfe": res.nfe,
+                   "synthesis_s": round(synth, 3), "checkpoint": str(ckpt)}
+        print(json.dumps(summary))
+        return summary

@@ -1,0 +1,335 @@
+"""``TTSFlowModule``: a Voicebox-style infilling flow on mel spectrograms with a jointly trained duration model.
+
+Training (Voicebox, Le et al. 2023, with the paper's per-sample guidance dropout, ``algo:training``). For a batch of
+normalized log-mels ``x1`` (B, T, M) with frame-aligned phones::
+
+    m ~ a contiguous span of 70-100% of each sample's valid frames (all of them with probability p_text_only)
+    context = x1 * (1 - m)                                   (the audio the model may see)
+    b ~ Bernoulli(p_uncond) per sample: phones and context both replaced by the null condition
+    loss = CFM loss of e:cfm_loss on the frames in m only    (GuidedFlowModule.loss with loss_mask=m)
+         + duration_weight * L1(log(1 + d_hat), log(1 + d)) on a masked span of phones (DurationPredictor)
+
+Sampling: the guided field ``(1 - w) u(x | null) + w u(x | phones, context)`` (``w = 1``: unguided) from
+``x0 ~ N(0, I)`` at ``t = 0`` to ``t = 1``, one batched forward per evaluation. Continuation: the context is the
+prompt's mel and zeros after it; the phones are the prompt's aligned phones followed by the text's phones with
+predicted durations. Text-only: no context at all (a fully masked context, as with ``p_text_only``).
+
+The data module's :meth:`datamodules.mel.MelDataModule.metadata` (mel front-end, phone vocabulary, normalization
+statistics, speakers) is stored in ``checkpoint["gf_tts"]["meta"]``, so a checkpoint alone synthesises and is
+evaluated with the front-end it was trained on.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import torch
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from torch import Tensor, nn
+
+from datamodules.audio import MelFrontend
+from datamodules.mel import PhoneVocab
+from gf.module import GuidedFlowModule
+from gf.paths import Scheduler
+from tasks.tts.duration import DurationPredictor
+
+__all__ = ["Prompt", "SynthesisOutput", "TTSFlowModule", "draw_frame_spans"]
+
+
+def draw_frame_spans(lengths: Tensor, max_len: int, fraction: Sequence[float] = (0.7, 1.0), p_all: float = 0.0,
+                     generator: torch.Generator | None = None) -> Tensor:
+    """A bool ``(B, max_len)`` mask: per sample a contiguous span of ``U(fraction)`` of its ``lengths[b]`` frames.
+
+    With probability ``p_all`` a sample's span is all its frames. Frames at or past ``lengths[b]`` are never masked.
+    """
+    b = lengths.shape[0]
+    dev = lengths.device
+    lo, hi = float(fraction[0]), float(fraction[1])
+    u = torch.rand(b, generator=generator, device=dev)
+    frac = lo + (hi - lo) * u
+    span = torch.ceil(frac * lengths.float()).long().clamp(min=1)
+    span = torch.minimum(span, lengths)
+    if p_all > 0:
+        everything = torch.rand(b, generator=generator, device=dev) < p_all
+        span = torch.where(everything, lengths, span)
+    start = (torch.rand(b, generator=generator, device=dev) * (lengths - span + 1).float()).floor().long()
+    idx = torch.arange(max_len, device=dev)[None, :]
+    return (idx >= start[:, None]) & (idx < (start + span)[:, None])
+
+
+@dataclass
+class Prompt:
+    """An audio prompt: its normalized mel ``(Tp, M)``, the phone ids spoken in it and their frame durations."""
+
+    mel: Tensor
+    phone_ids: list[int]
+    durations: list[int]
+
+    def __post_init__(self) -> None:
+        if len(self.phone_ids) != len(self.durations):
+            raise ValueError(f"prompt has {len(self.phone_ids)} phones but {len(self.durations)} durations")
+        if sum(self.durations) != self.mel.shape[0]:
+            raise ValueError(f"prompt durations sum to {sum(self.durations)} frames but its mel has {self.mel.shape[0]}")
+
+
+@dataclass
+class SynthesisOutput:
+    """Generated mels (normalized, ``(T_b, M)`` each, the prompt frames included) and where the prompt ends."""
+
+    mels: list[Tensor]
+    prompt_frames: list[int]
+    durations: list[list[int]]
+    nfe: int
+    seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class TTSFlowModule(GuidedFlowModule):
+    """Zero-shot TTS as a guided flow: :class:`gf.nets.voicebox.VoiceboxNet` plus a :class:`DurationPredictor`.
+
+    Args:
+        net: the mel net (``VoiceboxNet``), called with ``cond = {"phones", "context", "frame_mask"}``.
+        p_uncond: per-sample probability of dropping phones and context together (Voicebox: 0.2).
+        p_text_only: per-sample probability of masking every frame (no context, text only), so that text-only
+            synthesis is in the training distribution.
+        mask_fraction: the masked span covers ``U(mask_fraction)`` of the frames (Voicebox: 70-100%).
+        duration_*: the duration model's size; ``duration_weight`` scales its loss in the joint objective.
+        sample_steps, sample_solver: defaults for synthesis (midpoint with 16 steps = 32 NFE).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        scheduler: Scheduler | None = None,
+        p_uncond: float = 0.2,
+        p_text_only: float = 0.1,
+        mask_fraction: tuple[float, float] = (0.7, 1.0),
+        duration_dim: int = 256,
+        duration_layers: int = 4,
+        duration_heads: int = 4,
+        duration_dropout: float = 0.1,
+        duration_weight: float = 1.0,
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        data_shape: Sequence[int] | None = None,
+        sample_guidance: float | str = 1.0,
+        sample_steps: int = 16,
+        sample_solver: str = "midpoint",
+    ) -> None:
+        super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
+                         lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
+                         sample_steps=sample_steps, sample_solver=sample_solver)
+        lo, hi = (float(v) for v in mask_fraction)
+        if not 0.0 < lo <= hi <= 1.0:
+            raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")
+        if not 0.0 <= p_text_only <= 1.0:
+            raise ValueError(f"p_text_only must be in [0, 1], got {p_text_only}")
+        self.p_text_only, self.mask_fraction = float(p_text_only), (lo, hi)
+        num_phones = int(getattr(net, "num_phones", 0) or net.init_args["num_phones"])
+        self.duration = DurationPredictor(num_phones=num_phones, d_model=duration_dim, num_layers=duration_layers,
+                                          num_heads=duration_heads, dropout=duration_dropout)
+        self.duration_weight = float(duration_weight)
+        self.num_phones = num_phones
+        self.tts_meta: dict[str, Any] | None = None
+
+    # --- metadata -------------------------------------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None and hasattr(dm, "metadata"):
+            self.set_meta(dm.metadata())
+
+    def set_meta(self, meta: dict[str, Any]) -> None:
+        """Adopt a data module's metadata; the net must have room for its phone vocabulary."""
+        n = len(meta["vocab"])
+        if n > self.num_phones:
+            raise ValueError(f"the data has {n} phone symbols (with PAD and UNK) but the net's num_phones is "
+                             f"{self.num_phones}: set model.init_args.net.init_args.num_phones >= {n}")
+        n_mels = MelFrontend.from_dict(meta["frontend"]).n_mels
+        net_mels = getattr(self.net, "n_mels", None)
+        if net_mels is not None and int(net_mels) != n_mels:
+            raise ValueError(f"the data's front-end has n_mels={n_mels} but the net has n_mels={net_mels}: set "
+                             f"model.init_args.net.init_args.n_mels={n_mels}")
+        self.tts_meta = dict(meta)
+        self._cache = {}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_save_checkpoint(checkpoint)
+        checkpoint["gf_tts"] = {"meta": self.tts_meta}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_load_checkpoint(checkpoint)
+        meta = (checkpoint.get("gf_tts") or {}).get("meta")
+        if meta is not None:
+            self.set_meta(meta)
+
+    def _meta(self) -> dict[str, Any]:
+        if self.tts_meta is None:
+            raise ValueError("this TTSFlowModule has no data metadata: train it with a MelDataModule or load a "
+                               "checkpoint written by gf fit")
+        return self.tts_meta
+
+    @property
+    def frontend(self) -> MelFrontend:
+        return MelFrontend.from_dict(self._meta()["frontend"])
+
+    @property
+    def vocab(self) -> PhoneVocab:
+        return PhoneVocab.from_list(self._meta()["vocab"])
+
+    def _stats(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        meta = self._meta()
+        mean = torch.as_tensor(meta["mel_mean"], dtype=like.dtype, device=like.device)
+        std = torch.as_tensor(meta["mel_std"], dtype=like.dtype, device=like.device)
+        return mean, std
+
+    def normalize(self, log_mel: Tensor) -> Tensor:
+        mean, std = self._stats(log_mel)
+        return (log_mel - mean) / std
+
+    def denormalize(self, mel: Tensor) -> Tensor:
+        mean, std = self._stats(mel)
+        return mel * std + mean
+
+    # --- training -------------------------------------------------------------------------------------------------
+    def _record_shape(self, x1: Tensor) -> None:
+        if self.data_shape is None:
+            self.data_shape = (int(x1.shape[-1]),)  # mel bins; the number of frames varies
+
+    def tts_losses(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """(flow loss on the masked frames, duration loss) on a batch of :class:`datamodules.mel.MelDataModule`."""
+        x1, fm = batch["x"], batch["frame_mask"]
+        span = draw_frame_spans(batch["lengths"], x1.shape[1], self.mask_fraction, self.p_text_only, generator)
+        span = span & fm
+        context = x1 * (~span).unsqueeze(-1).to(x1.dtype)
+        cond = {"phones": batch["phones"], "context": context, "frame_mask": fm}
+        flow = self.loss(x1, cond, generator=generator, loss_mask=span.unsqueeze(-1))
+        dur = self.duration.loss(batch["phone_ids"], batch["durations"], batch["phone_mask"], generator=generator)
+        return flow, dur
+
+    def training_step(self, batch: Any, batch_idx: int) -> Tensor:
+        self._record_shape(batch["x"])
+        flow, dur = self.tts_losses(batch)
+        loss = flow + self.duration_weight * dur
+        b = batch["x"].shape[0]
+        self.log("train/loss", flow, prog_bar=True, batch_size=b)
+        self.log("train/duration_loss", dur, prog_bar=True, batch_size=b)
+        return loss
+
+    def _eval_losses(self, batch: Any, batch_idx: int) -> tuple[Tensor, Tensor, int]:
+        g = torch.Generator(device=batch["x"].device).manual_seed(1234 + batch_idx)
+        flow, dur = self.tts_losses(batch, generator=g)
+        return flow, dur, batch["x"].shape[0]
+
+    def validation_step(self, batch: Any, batch_idx: int) -> Tensor:
+        flow, dur, b = self._eval_losses(batch, batch_idx)
+        self.log("val/loss", flow, prog_bar=True, batch_size=b, sync_dist=True)
+        self.log("val/duration_loss", dur, batch_size=b, sync_dist=True)
+        return flow
+
+    def test_step(self, batch: Any, batch_idx: int) -> Tensor:
+        flow, dur, b = self._eval_losses(batch, batch_idx)
+        self.log("test/loss", flow, batch_size=b, sync_dist=True)
+        self.log("test/duration_loss", dur, batch_size=b, sync_dist=True)
+        return flow
+
+    def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
+        """Text-only synthesis of a batch's phone sequences (durations predicted), with the ``sample_*`` defaults."""
+        ids = [row[m].tolist() for row, m in zip(batch["phone_ids"], batch["phone_mask"])]
+        out = self.synthesize(ids)
+        return {"mels": out.mels, "durations": out.durations, "nfe": out.nfe, "id": batch.get("id")}
+
+    # --- synthesis ------------------------------------------------------------------------------------------------
+    def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance) -> Tensor:
+        """The guided field; at ``w = 0`` the null forward keeps the padding mask (``net(t, x, None)`` would not)."""
+        if isinstance(cond, dict) and isinstance(guidance, (int, float)) and float(guidance) == 0.0:
+            null = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+            return self.net(t, x, cond, null_mask=null)
+        return super().velocity(t, x, cond, guidance)
+
+    def phone_ids(self, phones: Sequence[str]) -> list[int]:
+        """Phone symbols to ids of the training vocabulary (unknown symbols -> UNK, with a warning)."""
+        vocab = self.vocab
+        ids = vocab.encode(list(phones))
+        unknown = sorted({p for p, i in zip(phones, ids) if i == vocab.UNK})
+        if unknown:
+            warnings.warn(f"phones {unknown} are not in the training vocabulary; they are read as UNK", stacklevel=2)
+        return ids
+
+    @torch.no_grad()
+    def predict_durations(self, phone_ids: list[list[int]], prompts: Sequence[Prompt | None] | None = None,
+                          scale: float = 1.0) -> list[list[int]]:
+        """Frame durations of each full sequence (prompt phones, then text phones); the prompt's are kept."""
+        prompts = list(prompts) if prompts is not None else [None] * len(phone_ids)
+        dev = next(self.parameters()).device
+        full = [(p.phone_ids if p is not None else []) + list(ids) for ids, p in zip(phone_ids, prompts)]
+        P = max(len(f) for f in full)
+        ids = torch.zeros(len(full), P, dtype=torch.long, device=dev)
+        mask = torch.zeros(len(full), P, dtype=torch.bool, device=dev)
+        known = torch.zeros_like(mask)
+        kd = torch.zeros(len(full), P, dtype=torch.long, device=dev)
+        for b, (f, p) in enumerate(zip(full, prompts)):
+            ids[b, :len(f)] = torch.tensor(f, dtype=torch.long)
+            mask[b, :len(f)] = True
+            if p is not None and p.durations:
+                kd[b, :len(p.durations)] = torch.tensor(p.durations, dtype=torch.long)
+                known[b, :len(p.durations)] = True
+        was = self.duration.training
+        self.duration.eval()
+        d = self.duration.predict(ids, mask, known_durations=kd, known=known, scale=scale)
+        self.duration.train(was)
+        return [d[b, :len(f)].tolist() for b, f in enumerate(full)]
+
+    @torch.no_grad()
+    def synthesize(self, phone_ids: list[list[int]], prompts: Sequence[Prompt | None] | None = None,
+                   guidance=None, steps: int | None = None, solver: str | None = None,
+                   generator: torch.Generator | None = None, durations: list[list[int]] | None = None,
+                   duration_scale: float = 1.0, noise_std: float = 1.0) -> SynthesisOutput:
+        """Mels for ``phone_ids`` (one list of text phone ids per utterance), continuing ``prompts`` where given.
+
+        Durations are predicted unless ``durations`` (of the full sequences, prompt phones first) are given.
+        Returns normalized mels of whole utterances (prompt frames first, copied from the prompt).
+        """
+        prompts = list(prompts) if prompts is not None else [None] * len(phone_ids)
+        if len(prompts) != len(phone_ids):
+            raise ValueError(f"{len(phone_ids)} texts but {len(prompts)} prompts")
+        start = time.perf_counter()
+        if durations is None:
+            durations = self.predict_durations(phone_ids, prompts, scale=duration_scale)
+        p = next(self.parameters())
+        dev, dt = p.device, p.dtype
+        M = int(self.net.n_mels) if hasattr(self.net, "n_mels") else self.frontend.n_mels
+        full = [(pr.phone_ids if pr is not None else []) + list(ids) for ids, pr in zip(phone_ids, prompts)]
+        lengths = [max(int(sum(d)), 1) for d in durations]
+        T = max(lengths)
+        B = len(full)
+        phones = torch.zeros(B, T, dtype=torch.long, device=dev)
+        context = torch.zeros(B, T, M, dtype=dt, device=dev)
+        fm = torch.zeros(B, T, dtype=torch.bool, device=dev)
+        prompt_frames = []
+        for b, (f, d, pr) in enumerate(zip(full, durations, prompts)):
+            if len(f) != len(d):
+                raise ValueError(f"utterance {b}: {len(f)} phones but {len(d)} durations")
+            seq = torch.repeat_interleave(torch.tensor(f, dtype=torch.long), torch.tensor(d, dtype=torch.long))
+            phones[b, :len(seq)] = seq.to(dev)
+            fm[b, :lengths[b]] = True
+            tp = 0
+            if pr is not None:
+                tp = pr.mel.shape[0]
+                context[b, :tp] = pr.mel.to(device=dev, dtype=dt)
+            prompt_frames.append(tp)
+        cond = {"phones": phones, "context": context, "frame_mask": fm}
+        g_dev = generator.device if generator is not None else dev
+        x0 = noise_std * torch.randn((B, T, M), device=g_dev, dtype=dt, generator=generator).to(dev)
+        x = self.sample(cond=cond, guidance=guidance, steps=steps, solver=solver, x0=x0)
+        mels = []
+        for b in range(B):
+            m = x[b, :lengths[b]].clone()
+            if prompt_frames[b]:
+                m[:prompt_frames[b]] = context[b, :prompt_frames[b]]
+            mels.append(m)
+        seconds = time.perf_counter() - start
+        return SynthesisOutput(mels=mels, prompt_frames=prompt_frames, durations=[list(map(int, d)) for d in durations],
+                               nfe=int(self.last_nfe or 0), seconds=seconds)
