@@ -168,7 +168,7 @@ def test_evaluate_audio_and_plots(evaluated, mode):
             assert meta["text"] and isinstance(meta["transcript"], str)
             assert meta["w"] == w and meta["nfe"] == 4 and meta["mode"] == mode
             if mode == "continuation":
-                assert meta["prompt"] and meta["prompt_seconds"] > 0
+                assert meta["prompt"] and meta["scored_from_seconds"] > 0
     assert (p.parent / f"{p.name}_mels.png").stat().st_size > 0
     if mode == "continuation":
         assert (p.parent / f"{p.name}_similarity.png").stat().st_size > 0
