@@ -153,7 +153,6 @@ class TTSFlowModule(GuidedFlowModule):
             raise ValueError(f"the data's front-end has n_mels={n_mels} but the net has n_mels={net_mels}: set "
                              f"model.init_args.net.init_args.n_mels={n_mels}")
         self.tts_meta = dict(meta)
-        self._cache = {}
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_save_checkpoint(checkpoint)
