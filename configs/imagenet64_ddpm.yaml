@@ -6,7 +6,7 @@
 #   --trainer.num_nodes N --data.init_args.batch_size $((2048 / (8 * N)))
 #   gf fit -c configs/imagenet64_ddpm.yaml --data.init_args.root /path/to/imagenet64
 # For webdataset shards (tools/images_to_shards.py) replace the data block with
-#   class_path: datamodules.shards.ShardImageDataModule, init_args: {shards: "dir/shard-{000000..000127}.tar"}
+#   class_path: datamodules.shards.ShardImageDataModule, init_args: {shards: "dir/shard-{000000..000128}.tar"}  (129 shards from tools/images_to_shards.py --maxcount 10000)
 seed_everything: 0
 trainer:
   default_root_dir: runs/imagenet64_ddpm

@@ -5,8 +5,10 @@
 # One line switches the method:
 #   FM-CS: the `scheduler:` line (or --model.init_args.scheduler gf.paths.CosineScheduler)
 #   DDPM:  the `model: class_path:` line -> gf.diffusion.DiffusionModule (eps prediction, VP scheduler by
-#          default); configs/toy2d_ddpm.yaml is that config. (Overriding class_path on the command line
-#          does not work here: jsonargparse re-checks init_args before resolving ${...} and drops `net`.)
+#          default); configs/toy2d_ddpm.yaml is that config (also sampling with ddpm, 50 steps). On the command
+#          line, --model.class_path gf.diffusion.DiffusionModule keeps this config's init_args that the new class
+#          takes (the net with its ${...}; sample_solver midpoint: the probability-flow ODE); it still writes to
+#          runs/toy2d unless --trainer.default_root_dir says otherwise.
 seed_everything: 0
 trainer:
   default_root_dir: runs/toy2d

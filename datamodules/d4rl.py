@@ -37,6 +37,8 @@ from lightning.pytorch import LightningDataModule
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
+from datamodules.loaders import train_loader
+
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 
 #: D4RL's reference returns ``(random, expert)`` per env family (``d4rl.infos.REF_MIN_SCORE / REF_MAX_SCORE``).
@@ -600,8 +602,8 @@ class D4RLDataModule(LightningDataModule):
         if len(self.train_set) < self.batch_size:
             raise ValueError(f"{self.path}: {len(self.train_set)} training windows, fewer than batch_size="
                              f"{self.batch_size} (drop_last=True would give no batch); lower the option batch_size")
-        return DataLoader(self.train_set, batch_size=self.batch_size, shuffle=True, drop_last=True,
-                          num_workers=self.num_workers, generator=torch.Generator().manual_seed(self.seed))
+        # shuffled by seed and resumable mid-epoch
+        return train_loader(self.train_set, batch_size=self.batch_size, seed=self.seed, num_workers=self.num_workers)
 
     def val_dataloader(self) -> DataLoader:
         # one fixed random order (by seed): a limit_val_batches subset then covers windows of every validation

@@ -8,6 +8,7 @@ and ``y`` in 0..999; training images are flipped horizontally at random.
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 from typing import Sequence
 
@@ -16,23 +17,49 @@ import torch
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
+from datamodules.loaders import RandomFlip, SeededAugmentation, train_loader
+
 TRAIN_FILES = tuple(f"train_data_batch_{i}.npz" for i in range(1, 11))
 VAL_FILE = "val_data.npz"
+
+#: where the files come from, for the message of a missing file
+SOURCE = ("the 64x64 npz files of Downsampled ImageNet (Chrabaszcz, Loshchilov & Hutter 2017; train_data_batch_1..10"
+          ".npz and val_data.npz): download Imagenet64_train_part1_npz.zip, Imagenet64_train_part2_npz.zip and "
+          "Imagenet64_val_npz.zip from https://image-net.org/download-images.php (an ImageNet account is needed), "
+          "unzip them into one directory and give it with --data.init_args.root DIR")
+
+
+def missing_files_message(root: Path, missing: Sequence[str], needed: Sequence[str]) -> str:
+    """One line for files of ``needed`` not found under ``root``: which, and where the data come from."""
+    if not root.is_dir():
+        where = f"the directory {root} does not exist"
+    elif len(needed) == 1:
+        where = "no such file"
+    else:
+        where = f"{len(missing)} of the {len(needed)} files this run reads are missing from {root}"
+    return f"downsampled-ImageNet file not found: {root / missing[0]} ({where}); the data are {SOURCE}"
 
 
 def read_npz_batch(path: str | Path, image_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """``(images uint8 (N, 3, S, S), labels int64 (N,) in 0..999)`` from one downsampled-ImageNet npz file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"downsampled-ImageNet file not found: {path}")
+        raise FileNotFoundError(missing_files_message(path.parent, [path.name], [path.name]))
+    with open(path, "rb") as fh:
+        head = fh.read(6)
+    if head.startswith(b"\x93NUMPY"):
+        raise ValueError(f"{path}: a .npy array, not an npz archive with keys 'data' and 'labels'")
+    if not head.startswith(b"PK"):
+        raise ValueError(f"{path}: not an npz file (an npz is a zip archive, starting with b'PK'; this file starts "
+                         f"with {head!r}); expected a downsampled-ImageNet npz with keys 'data' and 'labels'")
     try:
         with np.load(path) as f:
             missing = [k for k in ("data", "labels") if k not in f.files]
             if missing:
                 raise KeyError(f"{path}: missing key(s) {missing}; expected 'data' and 'labels', found {f.files}")
             data, labels = f["data"], np.asarray(f["labels"])
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a readable npz file ({e})") from e
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable npz file, truncated or corrupted? ({e})") from e
     d = 3 * image_size * image_size
     if data.dtype != np.uint8 or data.ndim != 2 or data.shape[1] != d:
         raise ValueError(f"{path}: key 'data' must be uint8 of shape (N, {d}), got {data.dtype} {data.shape}")
@@ -44,8 +71,8 @@ def read_npz_batch(path: str | Path, image_size: int = 64) -> tuple[np.ndarray, 
     return data.reshape(-1, 3, image_size, image_size), labels - 1
 
 
-class NpzImageDataset(Dataset):
-    """The images of one npz batch file, as ``(x in [-1, 1], y)`` pairs."""
+class NpzImageDataset(SeededAugmentation, Dataset):
+    """The images of one npz batch file, as ``(x in [-1, 1], y)`` pairs (``flip``: seeded by epoch and index)."""
 
     def __init__(self, path: str | Path, image_size: int = 64, flip: bool = False) -> None:
         self.images, self.labels = read_npz_batch(path, image_size)
@@ -56,7 +83,7 @@ class NpzImageDataset(Dataset):
 
     def __getitem__(self, i: int):
         x = torch.from_numpy(self.images[i]).float() / 127.5 - 1.0
-        if self.flip and torch.rand(()) < 0.5:
+        if self.flip and torch.rand((), generator=self.aug_generator(i)) < 0.5:
             x = x.flip(-1)
         return x, int(self.labels[i])
 
@@ -75,15 +102,22 @@ class ImageNet64DataModule(LightningDataModule):
         self.train_files, self.val_file = list(train_files), val_file
 
     def setup(self, stage: str | None = None) -> None:
+        needed = [*self.train_files, self.val_file] if stage in (None, "fit") else [self.val_file]
+        missing = [f for f in needed if not (self.root / f).is_file()]
+        if missing:  # before reading any: the message lists what is missing and where the data come from
+            raise FileNotFoundError(missing_files_message(self.root, missing, needed))
         if stage in (None, "fit"):
-            self.train_set = ConcatDataset(
-                [NpzImageDataset(self.root / f, self.image_size, flip=True) for f in self.train_files]
-            )
+            # flipped on top of the concatenation: the flip of an image is a function of (seed, epoch, index)
+            self.train_set = RandomFlip(ConcatDataset(
+                [NpzImageDataset(self.root / f, self.image_size) for f in self.train_files]
+            ))
         self.val_set = NpzImageDataset(self.root / self.val_file, self.image_size)
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(self.train_set, batch_size=self.batch_size, shuffle=True, drop_last=True,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        """Shuffled by ``PL_GLOBAL_SEED`` (``seed_everything``) and resumable mid-epoch
+        (:func:`datamodules.loaders.train_loader`)."""
+        return train_loader(self.train_set, batch_size=self.batch_size, seed=None, num_workers=self.num_workers,
+                            persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
         return DataLoader(self.val_set, batch_size=self.batch_size, num_workers=self.num_workers)

@@ -13,9 +13,15 @@ from lightning.pytorch import LightningDataModule
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, TensorDataset
 
+from datamodules.loaders import SeededAugmentation, train_loader
 
-class FlipDataset(Dataset):
-    """``(x, y)`` pairs with an optional random horizontal flip of ``x`` (ImageNet-style augmentation)."""
+
+class FlipDataset(SeededAugmentation, Dataset):
+    """``(x, y)`` pairs with an optional random horizontal flip of ``x`` (ImageNet-style augmentation).
+
+    Each flip is a function of the seed, the epoch and ``i`` (:class:`datamodules.loaders.SeededAugmentation`),
+    so a resumed run flips the same images.
+    """
 
     def __init__(self, x: Tensor, y: Tensor, flip: bool = False) -> None:
         if x.shape[0] != y.shape[0]:
@@ -27,7 +33,7 @@ class FlipDataset(Dataset):
 
     def __getitem__(self, i: int):
         x = self.x[i]
-        if self.flip and torch.rand(()) < 0.5:
+        if self.flip and torch.rand((), generator=self.aug_generator(i)) < 0.5:
             x = x.flip(-1)
         return x, self.y[i]
 
@@ -73,8 +79,9 @@ class InMemoryImageDataModule(LightningDataModule):
         self._loaded = True
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(FlipDataset(self.train_x, self.train_y, self.flip), batch_size=self.batch_size,
-                          shuffle=True, drop_last=True, num_workers=self.num_workers)
+        """Shuffled by ``seed`` and resumable mid-epoch (:func:`datamodules.loaders.train_loader`)."""
+        return train_loader(FlipDataset(self.train_x, self.train_y, self.flip), batch_size=self.batch_size,
+                            seed=self.seed, num_workers=self.num_workers)
 
     def val_dataloader(self) -> DataLoader:
         return DataLoader(TensorDataset(self.val_x, self.val_y), batch_size=self.batch_size,

@@ -39,8 +39,11 @@ the whole utterance's.
 
 **Shards.** ``shards="dir/train-{000000..000003}.tar"``: webdataset samples ``{key}.flac`` or ``{key}.wav``
 plus ``{key}.json`` (the manifest record without ``audio``; keys must not contain dots, webdataset splits
-the extension at the first one), split by node and then by DataLoader worker (give at least
-``world_size x num_workers`` shards). The ``split`` field of shard records is ignored (the shard set is the
+the extension at the first one), split by rank and then by DataLoader worker (give at least
+``world_size x num_workers`` shards), with a fixed training epoch of ``epoch_samples`` samples over all
+ranks (default: the train shards' samples, heldout speakers not counted), so every rank steps
+``epoch_samples // (world_size x batch_size)`` batches (:mod:`datamodules.shards`); a truncated or non-tar
+shard is an error that names it. The ``split`` field of shard records is ignored (the shard set is the
 split); heldout speakers are filtered out of the train shards. Vocabulary and statistics come from the first
 ``stats_utterances`` training samples (a phone first seen later maps to UNK, counted in ``vocab.unknown``).
 """
@@ -50,7 +53,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tarfile
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -63,6 +65,9 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from datamodules.audio import MelFrontend, load_audio
+from datamodules.shards import ShardLoader, read_shard, shard_loader, shard_urls
+from datamodules.shards import count_shard_samples as _count_shards
+from datamodules.loaders import SeededAugmentation, train_loader
 from datamodules.textgrid import read_textgrid
 
 SPLITS = ("train", "val", "test")
@@ -437,16 +442,21 @@ class MelFeatures:
                 "durations": torch.from_numpy(dur), "id": utt.id, "text": utt.text, "speaker": utt.speaker}
 
 
-def _crop(item: dict[str, Any], max_frames: int, mode: str | None) -> dict[str, Any]:
+def _crop(item: dict[str, Any], max_frames: int, mode: str | None,
+          generator: torch.Generator | None = None) -> dict[str, Any]:
     T = item["x"].shape[0]
     if mode is None or T <= max_frames:
         return item
-    start = int(torch.randint(0, T - max_frames + 1, ())) if mode == "random" else 0
+    start = int(torch.randint(0, T - max_frames + 1, (), generator=generator)) if mode == "random" else 0
     return crop_item(item, start, max_frames)
 
 
-class MelDataset(Dataset):
-    """Items of ``utterances`` (``crop``: ``"random"`` / ``"first"`` window of ``max_frames``, or None)."""
+class MelDataset(SeededAugmentation, Dataset):
+    """Items of ``utterances`` (``crop``: ``"random"`` / ``"first"`` window of ``max_frames``, or None).
+
+    A random crop of item ``i`` is a function of the seed, the epoch and ``i``
+    (:class:`datamodules.loaders.SeededAugmentation`), so a resumed run crops the same windows.
+    """
 
     def __init__(self, features: MelFeatures, utterances: list[Utterance], max_frames: int,
                  crop: str | None = None) -> None:
@@ -458,7 +468,7 @@ class MelDataset(Dataset):
         return len(self.utterances)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        return _crop(self.features.item(self.utterances[i]), self.max_frames, self.crop)
+        return _crop(self.features.item(self.utterances[i]), self.max_frames, self.crop, self.aug_generator(i))
 
 
 # ==================================================================== shards
@@ -498,22 +508,28 @@ class _ShardItems:
             yield _crop(self.features.item(utt, wav, cache=False), self.max_frames, self.crop)
 
 
-def _shard_urls(shards: str) -> list[str]:
-    from webdataset.shardlists import expand_urls
-
-    return expand_urls(shards)
-
-
-def count_shard_samples(shards: str) -> int | None:
+def count_shard_samples(shards: str, skip_speakers: Iterable[str] = ()) -> int | None:
     """Samples (keys with a ``.json`` member) in local tar shards, from the tar headers only; None when a
-    shard is not a local file (a ``pipe:`` or URL)."""
-    total = 0
-    for url in _shard_urls(shards):
-        if not os.path.isfile(url):
-            return None
-        with tarfile.open(url) as tf:
-            total += sum(1 for m in tf if m.isfile() and os.path.basename(m.name).split(".", 1)[-1] == "json")
-    return total
+    shard is not a local file (a ``pipe:`` or URL). With ``skip_speakers`` the json records are read and
+    those speakers' samples are not counted (the training samples when speakers are held out)."""
+    skip = {str(s) for s in skip_speakers}
+    if not skip:
+        return _count_shards(shards, member="json")
+    return _count_shards(shards, member="json", accept=_SpeakerNotIn(skip))
+
+
+class _SpeakerNotIn:
+    """``accept`` for :func:`count_shard_samples`: the json record's speaker is not one of ``speakers``
+    (an unreadable record counts: decoding it reports the error with its key)."""
+
+    def __init__(self, speakers: set[str]) -> None:
+        self.speakers = speakers
+
+    def __call__(self, raw: bytes) -> bool:
+        try:
+            return str(json.loads(raw).get("speaker")) not in self.speakers
+        except (ValueError, AttributeError):
+            return True
 
 
 # ==================================================================== data module
@@ -523,7 +539,9 @@ class MelDataModule(LightningDataModule):
     After :meth:`setup`: ``frontend`` (:class:`MelFrontend`), ``vocab`` (:class:`PhoneVocab`), ``mel_mean`` /
     ``mel_std`` (float32 ``(n_mels,)``), :meth:`utterances` per split, :meth:`load_item` for a whole
     utterance, and :meth:`metadata`, which is also the ``state_dict`` Lightning stores in checkpoints.
-    ``shuffle_buffer`` (an addition to the shared spec) is the webdataset sample shuffle buffer of the train shards.
+    ``shuffle_buffer`` (an addition to the shared spec) is the webdataset sample shuffle buffer of the train shards;
+    ``epoch_samples`` the training samples per epoch over all ranks with shards (default: counted, heldout speakers
+    not counted), so that every rank steps ``epoch_samples // (world_size x batch_size)`` batches.
     """
 
     def __init__(
@@ -542,6 +560,7 @@ class MelDataModule(LightningDataModule):
         stats_utterances: int = 2000,
         cache_mels: bool = True,
         shuffle_buffer: int = 1000,
+        epoch_samples: int | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -565,6 +584,10 @@ class MelDataModule(LightningDataModule):
         self.heldout_speakers = [str(s) for s in (heldout_speakers or [])]
         self.num_workers, self.seed, self.stats_utterances = int(num_workers), int(seed), int(stats_utterances)
         self.shuffle_buffer = int(shuffle_buffer)
+        if epoch_samples is not None and (isinstance(epoch_samples, bool) or int(epoch_samples) != epoch_samples
+                                          or epoch_samples < 1):
+            raise ValueError(f"epoch_samples must be a positive integer or null, got {epoch_samples!r}")
+        self.epoch_samples = None if epoch_samples is None else int(epoch_samples)
         self._splits: dict[str, list[Utterance]] | None = None
         self._meta: dict[str, Any] | None = None
         self._restored: dict[str, Any] | None = None
@@ -678,12 +701,9 @@ class MelDataModule(LightningDataModule):
         }
 
     def _setup_shards(self) -> None:
-        import webdataset as wds
-
         f = self.features
         heldout = set(self.heldout_speakers)
-        ds = wds.WebDataset(self.shards, shardshuffle=False, nodesplitter=None, workersplitter=None,
-                            empty_check=False)
+        ds = (sample for url in shard_urls(self.shards) for sample in read_shard(url))  # a bad shard: ShardError
         utts: list[Utterance] = []
         mels: list[Tensor] = []
         for sample in ds:
@@ -774,16 +794,16 @@ class MelDataModule(LightningDataModule):
         self._restored = None
 
     # ---------------------------------------------------------------- loaders
-    def _shard_dataset(self, urls: str, train: bool):
-        import webdataset as wds
-
-        ds = wds.WebDataset(urls, nodesplitter=wds.split_by_node, workersplitter=wds.split_by_worker,
-                            shardshuffle=100 if train else False, seed=self.seed, empty_check=False)
-        if train and self.shuffle_buffer > 0:
-            ds = ds.shuffle(self.shuffle_buffer)
+    def _shard_loader(self, urls: str, train: bool) -> ShardLoader:
+        """Rank- and worker-split shards (:func:`datamodules.shards.shard_loader`): training has a fixed epoch of
+        ``epoch_samples`` samples over all ranks (default: the train shards' samples without heldout speakers)."""
         skip = set(self.heldout_speakers) if train else set()
-        return ds.compose(_ShardItems(self.features, self.textgrid_dir, skip, self.max_frames,
-                                      "random" if train else "first"))
+        stage = _ShardItems(self.features, self.textgrid_dir, skip, self.max_frames, "random" if train else "first")
+        return shard_loader(urls, stage, train=train, batch_size=self.batch_size, num_workers=self.num_workers,
+                            seed=self.seed, shuffle_buffer=self.shuffle_buffer,
+                            epoch_samples=self.epoch_samples if train else None,
+                            count=lambda u: count_shard_samples(u, skip), trainer=self.trainer,
+                            collate_fn=collate_mel)
 
     def _check_ready(self) -> None:
         if not self._ready:
@@ -792,23 +812,22 @@ class MelDataModule(LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         self._check_ready()
         if self.shards is not None:
-            return DataLoader(self._shard_dataset(self.shards, train=True), batch_size=self.batch_size,
-                              num_workers=self.num_workers, collate_fn=collate_mel, drop_last=True)
+            return self._shard_loader(self.shards, train=True)
         train = self._splits["train"]
         if len(train) < self.batch_size:
             raise ValueError(f"{self.manifest}: {len(train)} training utterances, fewer than batch_size="
                              f"{self.batch_size} (drop_last=True would give no batch); lower the option batch_size")
-        return DataLoader(MelDataset(self.features, train, self.max_frames, crop="random"),
-                          batch_size=self.batch_size, shuffle=True, drop_last=True, num_workers=self.num_workers,
-                          collate_fn=collate_mel, generator=torch.Generator().manual_seed(self.seed))
+        # shuffled by seed and resumable mid-epoch (datamodules.loaders.train_loader)
+        return train_loader(MelDataset(self.features, train, self.max_frames, crop="random"),
+                            batch_size=self.batch_size, seed=self.seed, num_workers=self.num_workers,
+                            collate_fn=collate_mel)
 
     def val_dataloader(self) -> DataLoader | list:
         self._check_ready()
         if self.shards is not None:
             if self.val_shards is None:
                 return []
-            return DataLoader(self._shard_dataset(self.val_shards, train=False), batch_size=self.batch_size,
-                              num_workers=self.num_workers, collate_fn=collate_mel)
+            return self._shard_loader(self.val_shards, train=False)
         val = self._splits["val"]
         if not val:
             return []

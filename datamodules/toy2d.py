@@ -14,6 +14,8 @@ from lightning.pytorch import LightningDataModule
 from torch import Tensor
 from torch.utils.data import DataLoader, TensorDataset
 
+from datamodules.loaders import train_loader
+
 
 class GaussianMixture2D:
     """``q(x, y) = pi_y N(x | mu_y, std^2 I)`` with equal weights and means on a circle."""
@@ -70,7 +72,8 @@ class Toy2DMixtureDataModule(LightningDataModule):
         self.test_set = TensorDataset(*self.mixture.sample(self.num_val, g))
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(self.train_set, batch_size=self.batch_size, shuffle=True, drop_last=True)
+        """Shuffled by ``seed`` and resumable mid-epoch (:func:`datamodules.loaders.train_loader`)."""
+        return train_loader(self.train_set, batch_size=self.batch_size, seed=self.seed)
 
     def val_dataloader(self) -> DataLoader:
         return DataLoader(self.val_set, batch_size=self.batch_size)

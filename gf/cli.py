@@ -5,11 +5,21 @@
   ``${.....data.init_args.num_components}``) are resolved *after* command-line overrides, so an
   override of the referenced key reaches every place that uses it. The model and data are given by
   ``class_path`` (any :class:`gf.module.GuidedFlowModule` subclass, any ``LightningDataModule``).
-  A misspelled key is an error that names it. The resolved config is saved to the run's log
-  directory, never over the config file.
+  The resolved config is saved to the run's log directory, never over the config file.
+  ``--model.class_path X`` keeps the config's init_args that ``X`` takes (:mod:`gf.class_path_override`).
 * ``gf sample --ckpt CKPT``: samples for several guidance weights -> a ``.pt``/``.npz`` file and a PNG;
   ``gf sample --task NAME ...`` runs a task's own sampler (``--task tts --text "..." --out out.wav``).
 * ``gf evaluate --task NAME ...``: runs a task plugin (:mod:`gf.tasks`).
+
+``gf sample`` and ``gf evaluate`` also run under ``torchrun --nproc_per_node W -m gf.cli ...``: the sampling
+batches (rollout chunks, utterance batches) are split across the ranks and gathered on rank 0, which computes the
+metrics and writes the outputs; the results equal one process's (:mod:`gf.distributed`).
+
+Every input error of every subcommand is one line on stderr, ``gf <cmd>: <message>  (GF_DEBUG=1 shows the
+traceback)`` (:mod:`gf.errors`): a misspelled key names itself, where it was given and the keys accepted
+(:mod:`gf.config_errors`); a trainer config that needs GPUs or nodes this machine lacks says what it wants and the
+overrides that run it here (:mod:`gf.hardware`); bad option values, data files and checkpoints name the option or
+file and what was expected.
 """
 
 from __future__ import annotations
@@ -24,8 +34,15 @@ from typing import Sequence
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
 
+from gf.checkpoint import TRUST_ENV, TRUST_FLAG, read_checkpoint
+from gf.checkpoint_io import with_atomic_checkpoint_io
+from gf.class_path_override import rewrite_class_path_overrides
+from gf.config_errors import GFArgumentParser, config_files, instantiation_error
+from gf.distributed import distributed_context
+from gf.errors import reporting_errors
+from gf.hardware import check_hardware
 from gf.module import GuidedFlowModule
-from gf.parsing import guidance_list, int_list
+from gf.parsing import OneLineArgumentParser, guidance_list, int_list, positive_int, solver_name
 
 __all__ = ["GFCLI", "main", "sample_main", "evaluate_main"]
 
@@ -44,28 +61,86 @@ class GFCLI(LightningCLI):
             auto_configure_optimizers=False,  # the module takes its optimizer factory as an argument
             parser_kwargs=parser_kwargs,
             save_config_kwargs={"overwrite": True},
+            parser_class=kwargs.pop("parser_class", GFArgumentParser),  # one-line config errors
             args=args,
             **kwargs,
         )
 
+    def parse_arguments(self, parser, args) -> None:
+        """Parse, after :func:`gf.class_path_override.rewrite_class_path_overrides` (``--model.class_path X``
+        keeps the config's init_args that ``X`` takes, the net included)."""
+        if args is not None and not isinstance(args, (list, tuple)):
+            return super().parse_arguments(parser, args)
+        argv = list(sys.argv[1:] if args is None else args)
+        prog = f"gf {argv[0]}" if argv and not argv[0].startswith("-") else "gf"
+        argv = rewrite_class_path_overrides(argv, {"model": GuidedFlowModule, "data": LightningDataModule}, prog)
+        self.config = parser.parse_args(argv)
+        self._check_hardware(argv)
+
+    def instantiate_classes(self) -> None:
+        """Build the model, data and Trainer; a constructor's own error (``std must be > 0``) comes out in one line
+        naming the section and class, not inside jsonargparse's tree of union alternatives."""
+        try:
+            super().instantiate_classes()
+        except (ValueError, TypeError) as e:
+            config = self.config.get(self.subcommand) if self.subcommand else self.config
+            sections = {k: str((config.get(k) or {}).get("class_path")) for k in ("model", "data")}
+            err = instantiation_error(e, sections)
+            if err is None:
+                raise
+            raise err from e
+
+    def _check_hardware(self, argv: list[str]) -> None:
+        """:func:`gf.hardware.check_hardware`: the machine against the trainer config, right after parsing (before
+        seeding and before the model, data and Trainer are built)."""
+        subcommand = self.config.get("subcommand")
+        config = self.config.get(subcommand) if subcommand else self.config
+        check_hardware(config, subcommand or "fit", [str(p) for p in config_files(argv)])
+
+    def _parse_ckpt_path(self) -> None:
+        """Check a ``--ckpt_path`` file up front with :func:`gf.checkpoint.read_checkpoint` (safe loading, one-line
+        errors), and build the model that the config and command line describe.
+
+        LightningCLI would instead merge the checkpoint's hyper-parameters over the config, silently dropping
+        command-line overrides of the model (and only for an explicit file, not for ``--ckpt_path last``). Here a
+        checkpoint that does not fit the configured model is refused with the keys and shapes that differ
+        (``GuidedFlowModule.on_load_checkpoint``), however it was named.
+        """
+        if not self.config.get("subcommand"):
+            return
+        ckpt_path = self.config[self.config.subcommand].get("ckpt_path")
+        if ckpt_path and Path(ckpt_path).exists():
+            read_checkpoint(ckpt_path, map_location="cpu", mmap=True)
+
+    def instantiate_trainer(self, **kwargs):
+        """The trainer, with :class:`gf.checkpoint_io.AtomicCheckpointIO` (atomic saves, safe loads) unless the
+        config gives a CheckpointIO plugin (or a strategy object with one) of its own."""
+        config = self._get(self.config_init, "trainer", default={}) or {}
+        kwargs["plugins"] = with_atomic_checkpoint_io(kwargs.get("plugins", config.get("plugins")),
+                                                      kwargs.get("strategy", config.get("strategy")))
+        return super().instantiate_trainer(**kwargs)
+
 
 def sample_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gf sample", description="Sample a checkpoint at several guidance weights.")
+    p = OneLineArgumentParser(prog="gf sample", description="Sample a checkpoint at several guidance weights.")
     p.add_argument("--ckpt", required=True, help="checkpoint written by gf fit, or its directory (newest last*.ckpt)")
     p.add_argument("--guidance", type=guidance_list, default=[1.0, 2.0, 3.0, 4.0],
                    help="comma-separated guidance weights w (w=1: unguided; default 1,2,3,4) or schedules "
                         "(interval:W:T_LO:T_HI guides only for t in [T_LO, T_HI]; linear:W0:W1 ramps; see gf.schedules)")
-    p.add_argument("--steps", type=int, default=None, help="solver steps (default: the module's sample_steps)")
-    p.add_argument("--solver", default=None, help="euler|midpoint|heun|rk4|dopri5|... (diffusion: also ddpm|ddim)")
-    p.add_argument("--num-samples", type=int, default=1000, help="samples per condition value (default 1000)")
+    p.add_argument("--steps", type=positive_int, default=None, help="solver steps (default: the module's sample_steps)")
+    p.add_argument("--solver", type=solver_name, default=None, help="euler|midpoint|heun|rk4|dopri5|... (diffusion: also ddpm|ddim)")
+    p.add_argument("--num-samples", type=positive_int, default=1000, help="samples per condition value (default 1000)")
     p.add_argument("--cond", type=int_list, default=None,
                    help="class labels to sample (default: every class of a class-conditional net)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise-std", type=float, default=1.0, help="std of the starting noise (low temperature < 1)")
-    p.add_argument("--batch-size", type=int, default=1024)
+    p.add_argument("--batch-size", type=positive_int, default=1024)
     p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     p.add_argument("--out", default=None, help="samples file, .pt or .npz (default: next to the checkpoint)")
     p.add_argument("--png", default=None, help="figure path (default: the samples file with .png)")
+    p.add_argument(TRUST_FLAG, action="store_true",
+                   help="load a checkpoint that holds arbitrary pickled Python objects (torch.load "
+                        "weights_only=False; it can run code): only for files you trust. Every gf command takes it")
     return p
 
 
@@ -78,20 +153,28 @@ def _task_for(prog: str, argv: Sequence[str]):
     known, rest = pre.parse_known_args(argv)
     if known.task is None:
         return None, list(argv)
-    try:
-        return get_task(known.task), rest
-    except KeyError as e:
-        sys.exit(f"{prog}: {e.args[0]}")
+    with reporting_errors(prog):  # an unknown name, or a module:Class that does not import
+        try:
+            return get_task(known.task), rest
+        except AttributeError as e:
+            raise ImportError(f"--task {known.task}: {e}") from e
+
+
+def _in_distributed_context(fn):
+    """``fn`` run inside :func:`gf.distributed.distributed_context`: under ``torchrun`` every rank runs the same
+    task command, the task splits its work with :func:`gf.distributed.current` and rank 0 writes the outputs."""
+
+    def run(args):
+        with distributed_context():
+            return fn(args)
+
+    return run
 
 
 def _run_task(prog: str, task_cls, fn, args):
-    try:
+    """``fn(args)``; an input error is one line ``gf evaluate --task NAME: ...`` (:func:`gf.errors.reporting_errors`)."""
+    with reporting_errors(f"{prog} --task {task_cls.name}"):
         return fn(args)
-    except (ValueError, KeyError, FileNotFoundError, ImportError) as e:
-        if os.environ.get("GF_DEBUG"):
-            raise
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        sys.exit(f"{prog} --task {task_cls.name}: {msg}  (GF_DEBUG=1 shows the traceback)")
 
 
 def sample_main(argv: Sequence[str]) -> dict:
@@ -99,17 +182,28 @@ def sample_main(argv: Sequence[str]) -> dict:
     if task_cls is not None:  # a task's own sampler, e.g. gf sample --task tts --text "..."
         if not task_cls.has_sample():
             sys.exit(f"gf sample: task {task_cls.name!r} has no sampler of its own; use gf sample --ckpt CKPT")
-        parser = argparse.ArgumentParser(prog=f"gf sample --task {task_cls.name}", description=task_cls.description)
+        parser = OneLineArgumentParser(prog=f"gf sample --task {task_cls.name}", description=task_cls.description)
         task_cls.add_sample_arguments(parser)
-        return _run_task("gf sample", task_cls, task_cls().sample, parser.parse_args(rest))
+        return _run_task("gf sample", task_cls, _in_distributed_context(task_cls().sample), parser.parse_args(rest))
+    args = sample_parser().parse_args(argv)
+    with distributed_context() as ctx:  # under torchrun: the batches split across ranks, rank 0 writes
+        return _sample_checkpoint(args, ctx)
+
+
+def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     import torch
 
     from gf.plotting import plot_samples
     from gf.sampling import class_conditions, load_module, resolve_checkpoint, sample_sweep, save_samples
+    from gf.solvers import check_method
 
-    args = sample_parser().parse_args(argv)
     ckpt = resolve_checkpoint(args.ckpt)
-    module = load_module(ckpt, device=args.device)
+    module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None)
+    if args.solver is not None:  # ddpm/ddim need a diffusion checkpoint
+        try:
+            check_method(args.solver, getattr(module, "extra_solvers", ()))
+        except ValueError as e:
+            raise ValueError(f"--solver {args.solver}: {ckpt} holds a {type(module).__name__}: {e}") from None
     labels = args.cond
     if labels is None:
         n_cls = class_conditions(module)
@@ -117,8 +211,10 @@ def sample_main(argv: Sequence[str]) -> dict:
     cond = torch.tensor(labels).repeat_interleave(args.num_samples) if labels is not None else None
     result = sample_sweep(
         module, args.guidance, cond, num_samples=args.num_samples, steps=args.steps, solver=args.solver,
-        seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size, progress="gf sample",
+        seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size, progress="gf sample", dist=ctx,
     )
+    if result is None:  # not rank 0: rank 0 has every batch and writes the files
+        return {}
     result.meta["checkpoint"] = str(ckpt)
     out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + "_samples.pt")
     save_samples(result, out)
@@ -137,9 +233,9 @@ def evaluate_main(argv: Sequence[str]):
     if task_cls is None:
         names = ", ".join(known_tasks()) or "(none installed)"
         sys.exit(f"gf evaluate: --task is required; known tasks: {names}")
-    parser = argparse.ArgumentParser(prog=f"gf evaluate --task {task_cls.name}", description=task_cls.description)
+    parser = OneLineArgumentParser(prog=f"gf evaluate --task {task_cls.name}", description=task_cls.description)
     task_cls.add_arguments(parser)
-    return _run_task("gf evaluate", task_cls, task_cls().run, parser.parse_args(rest))
+    return _run_task("gf evaluate", task_cls, _in_distributed_context(task_cls().run), parser.parse_args(rest))
 
 
 USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...
@@ -149,7 +245,8 @@ USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...
   gf sample --task NAME [...]             a task's own sampler (tts: --text "..." -> out.wav)
   gf evaluate --task NAME [...]           run a task's evaluation (known: {tasks})
 
-  gf fit --help, gf sample --help, gf evaluate --task NAME --help for the options."""
+  gf fit --help, gf sample --help, gf evaluate --task NAME --help for the options.
+  --trust-checkpoint (any command): load checkpoints that need arbitrary pickled objects (can run code)."""
 
 
 def _set_threads() -> None:
@@ -167,9 +264,35 @@ def _set_threads() -> None:
             sys.exit(f"gf: GF_NUM_THREADS must be a positive integer, got {value!r}")
 
 
+def _take_trust_flag(args: list[str]) -> list[str]:
+    """``args`` without ``--trust-checkpoint``; when it was there, ``GF_TRUST_CHECKPOINT=1`` (inherited by DDP
+    ranks and read by :func:`gf.checkpoint.read_checkpoint`)."""
+    if TRUST_FLAG not in args:
+        return args
+    os.environ[TRUST_ENV] = "1"
+    return [a for a in args if a != TRUST_FLAG]
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     _set_threads()
-    args = list(sys.argv[1:] if argv is None else argv)
+    trusted_before = os.environ.get(TRUST_ENV)
+    args = _take_trust_flag(list(sys.argv[1:] if argv is None else argv))
+    if argv is None:
+        sys.argv[1:] = args  # LightningCLI (and the DDP launcher's child commands) read sys.argv
+    # every subcommand: an input error (a bad option or value, a missing or malformed file or checkpoint
+    # (gf.checkpoint.CheckpointError), a config the machine cannot run) is one line on stderr and exit 1
+    prog = f"gf {args[0]}" if args and not args[0].startswith("-") else "gf"
+    try:
+        with reporting_errors(prog):
+            _dispatch(args, argv)
+    finally:  # a later main() in the same Python process (a notebook, a test) is not trusted by this one's flag
+        if trusted_before is None:
+            os.environ.pop(TRUST_ENV, None)
+        else:
+            os.environ[TRUST_ENV] = trusted_before
+
+
+def _dispatch(args: list[str], argv: Sequence[str] | None) -> None:
     if not args or args[0] in ("-h", "--help"):
         from gf.tasks import known_tasks
 

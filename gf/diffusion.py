@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from gf.guidance import guided_velocity
 from gf.module import GuidedFlowModule
 from gf.paths import Scheduler, VPScheduler
-from gf.solvers import METHODS, Known, ODESolution
+from gf.solvers import METHODS, Known, ODESolution, check_method, check_steps
 
 __all__ = ["DiffusionModule", "DIFFUSION_SAMPLERS"]
 
@@ -66,6 +66,8 @@ class DiffusionModule(GuidedFlowModule):
             Without clipping the two are the same.
     """
 
+    extra_solvers = DIFFUSION_SAMPLERS
+
     def __init__(
         self,
         net: nn.Module,
@@ -82,6 +84,7 @@ class DiffusionModule(GuidedFlowModule):
         ode_t_max: float = 1.0 - 1e-4,
         prediction: str = "epsilon",
         ddim_eps: str | None = None,
+        nonfinite: str = "error",
     ) -> None:
         super().__init__(
             net=net,
@@ -93,6 +96,7 @@ class DiffusionModule(GuidedFlowModule):
             sample_guidance=sample_guidance,
             sample_steps=sample_steps,
             sample_solver=sample_solver,
+            nonfinite=nonfinite,
         )
         alpha0 = float(self.scheduler(torch.tensor(0.0)).alpha_t)
         if not alpha0 > 0:
@@ -145,18 +149,24 @@ class DiffusionModule(GuidedFlowModule):
         return self.path.epsilon_to_velocity(eps, x, torch.clamp(torch.as_tensor(t), max=self.ode_t_max))
 
     def _integrate(self, x0, cond, guidance, *, steps, solver, generator, **ode) -> ODESolution:
+        check_method(solver, DIFFUSION_SAMPLERS)  # the list of known solvers names ddpm and ddim too
         if solver not in DIFFUSION_SAMPLERS:
             return super()._integrate(x0, cond, guidance, steps=steps, solver=solver, generator=generator, **ode)
         if ode.get("t_grid") is not None:
             grid = torch.as_tensor(ode["t_grid"], dtype=x0.dtype, device=x0.device)
             if grid.ndim != 1 or grid.numel() < 2 or not bool((grid[1:] > grid[:-1]).all()):
                 raise ValueError("t_grid for ddpm/ddim must be a strictly increasing 1-D sequence of >= 2 times")
-        elif steps is None or int(steps) < 1:
-            raise ValueError(f"{solver} needs steps >= 1, got {steps}")
+        elif steps is None:
+            raise ValueError(f"{solver} needs steps >= 1, got None")
         elif getattr(self.scheduler, "discrete", False):  # the trained diffusion steps, respaced to `steps`
-            grid = self.scheduler.grid(int(steps), device=x0.device, dtype=x0.dtype)
+            steps, knots = check_steps(steps, f"{solver} steps"), self.scheduler.num_timesteps
+            if steps > knots:
+                raise ValueError(f"{solver} steps={steps}, but the model was trained on {knots} diffusion steps "
+                                 f"({type(self.scheduler).__name__}(num_timesteps={knots})); give steps in 1..{knots}")
+            grid = self.scheduler.grid(steps, device=x0.device, dtype=x0.dtype)
         else:
-            grid = torch.linspace(0.0, 1.0, int(steps) + 1, dtype=x0.dtype, device=x0.device)
+            grid = torch.linspace(0.0, 1.0, check_steps(steps, f"{solver} steps") + 1, dtype=x0.dtype,
+                                  device=x0.device)
         return self._discrete_sample(x0, cond, guidance, grid, solver, Known.of(ode.get("known"), x0), generator,
                                      ode.get("return_trajectory", False))
 

@@ -23,12 +23,27 @@ in training and the guided field as **one** batched forward of ``2B`` samples (c
 null stacked). A plain ``net(t, x, cond)`` still works: its batches are split into a
 conditional and a null forward (:func:`call_net`). Either way one evaluation of the guided
 field counts as one function evaluation (see :mod:`gf.solvers`).
+
+Batched or two passes (``batched=``). One ``2B`` forward is not always the faster way to get both fields: on
+a CPU, once a ``B`` forward is big enough to keep the cores busy, the ``2B`` activations stop fitting the caches
+and two ``B`` forwards win (``bench/guidance_forward.py``). ``batched=True`` stacks, ``False`` makes two passes
+(conditional, then null with an all-true ``null_mask``: the same field), ``"auto"`` (the default) picks per call
+with :func:`choose_batched`: **always batched on an accelerator**; on a CPU batched while one ``B`` forward costs
+at most :data:`CPU_BATCHED_MAX_FLOPS` (``8e9``) floating-point operations, two passes above. The net's cost per
+sample (the FLOPs of its linear and convolution layers, counted by forward hooks) is taken from its first batched
+forward at each sample shape and dtype, so the rule costs no extra forward. The CPU crossover depends on the net;
+the threshold fits the shipped U-Nets and transformer (a wide MLP on 2-D points crosses over earlier, at a few
+hundred samples, where both paths take milliseconds). Set the default for a process with ``GF_CFG_BATCHED=auto|1|0`` (and the threshold
+with ``GF_CFG_BATCHED_MAX_FLOPS``), or for a block with :func:`guidance_batching`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
-from typing import Any, Callable
+import os
+import weakref
+from typing import Any, Callable, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -41,6 +56,10 @@ __all__ = [
     "call_net",
     "index_condition",
     "guided_velocity",
+    "GuidedField",
+    "choose_batched",
+    "guidance_batching",
+    "CPU_BATCHED_MAX_FLOPS",
     "stack_conditions",
     "batch_size_of",
     "from_diffusers_scale",
@@ -150,15 +169,155 @@ def _as_weight(guidance: float | Tensor, like: Tensor) -> Tensor | float:
     return float(guidance)
 
 
+def _parse_batched(value: Any) -> bool | str:
+    if isinstance(value, bool) or value == "auto":
+        return value
+    text = str(value).strip().lower()
+    if text in ("auto", ""):
+        return "auto"
+    if text in ("1", "true", "yes", "on", "batched"):
+        return True
+    if text in ("0", "false", "no", "off", "split", "two_pass"):
+        return False
+    raise ValueError(f"batched must be True, False or 'auto' (GF_CFG_BATCHED=auto|1|0), got {value!r}")
+
+
+#: the ``batched`` mode used when a call gives none: ``GF_CFG_BATCHED`` (auto|1|0), default ``"auto"``
+_BATCHED_DEFAULT: bool | str = _parse_batched(os.environ.get("GF_CFG_BATCHED", "auto"))
+#: the CPU threshold of the ``"auto"`` rule: FLOPs of one ``B`` forward above which two passes beat one ``2B`` forward
+#: (measured on the shipped CPU nets at 1 thread: the crossovers lay between 4e9 and 1.2e10; bench/README.md)
+CPU_BATCHED_MAX_FLOPS: float = float(os.environ.get("GF_CFG_BATCHED_MAX_FLOPS", 8e9))
+
+
+@contextlib.contextmanager
+def guidance_batching(mode: bool | str) -> Iterator[None]:
+    """Within the block, guided fields that get no ``batched=`` use ``mode`` (``True``, ``False`` or ``"auto"``)."""
+    global _BATCHED_DEFAULT
+    old, _BATCHED_DEFAULT = _BATCHED_DEFAULT, _parse_batched(mode)
+    try:
+        yield
+    finally:
+        _BATCHED_DEFAULT = old
+
+
+def choose_batched(device_type: str, batch: int, flops_per_sample: float | None,
+                   max_flops: float | None = None) -> bool:
+    """The ``"auto"`` rule: one ``2B`` forward (``True``) or two ``B`` forwards (``False``) for a guided field.
+
+    Always batched off the CPU (an accelerator is launch-bound at the batch sizes of sampling, and one launch
+    sequence beats two). On the CPU batched while ``batch * flops_per_sample <= max_flops``
+    (:data:`CPU_BATCHED_MAX_FLOPS` when ``None``); unknown cost (``None``) is batched.
+    """
+    if device_type != "cpu" or flops_per_sample is None:
+        return True
+    limit = CPU_BATCHED_MAX_FLOPS if max_flops is None else float(max_flops)
+    return batch * float(flops_per_sample) <= limit
+
+
+# net -> {(sample shape, dtype): FLOPs per sample of one forward}; counted at the first batched forward
+_FLOPS: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
+_FLOPS_MAX_SHAPES = 64
+
+
+def _flops_cache(net: Any) -> dict | None:
+    try:
+        return _FLOPS.setdefault(net, {})
+    except TypeError:  # not weak-referenceable: no cost estimate, always batched
+        return None
+
+
+def _layer_flops(module: nn.Module, output: Any) -> int:
+    """FLOPs (2 per multiply-add) of a linear or convolution layer's forward, from its output's size."""
+    if not isinstance(output, Tensor):
+        return 0
+    if isinstance(module, nn.Linear):
+        return 2 * module.in_features * output.numel()
+    if isinstance(module, nn.modules.conv._ConvNd):
+        k = module.in_channels // module.groups
+        for s in module.kernel_size:
+            k *= s
+        return 2 * k * output.numel()
+    return 0
+
+
+def _counted_call(fn: Callable[[], Tensor]) -> tuple[Tensor, float | None]:
+    """``fn()`` with the FLOPs of the linear and convolution layers it runs counted (forward hooks; attention
+    products and elementwise work are not counted). ``None`` when nothing could be counted."""
+    total = [0]
+
+    def hook(module, args, output):
+        total[0] += _layer_flops(module, output)
+
+    handle = nn.modules.module.register_module_forward_hook(hook)
+    try:
+        out = fn()
+    finally:
+        handle.remove()
+    return out, (float(total[0]) if total[0] > 0 else None)
+
+
+def _use_batched(net: Any, x: Tensor, batched: bool | str | None) -> tuple[bool, dict | None, tuple | None]:
+    """``(batched?, cost cache, key)``; a returned cache means: count this (batched) forward into ``cache[key]``."""
+    mode = _BATCHED_DEFAULT if batched is None else _parse_batched(batched)
+    if mode != "auto":
+        return bool(mode), None, None
+    if x.device.type != "cpu":
+        return True, None, None
+    cache = _flops_cache(net)
+    if cache is None:
+        return True, None, None
+    key = (tuple(x.shape[1:]), x.dtype)
+    if key not in cache:
+        if len(cache) >= _FLOPS_MAX_SHAPES:
+            cache.clear()
+        return True, cache, key
+    return choose_batched("cpu", x.shape[0], cache[key]), None, None
+
+
+def _mix(u_cond: Tensor, u_null: Tensor, w: Tensor | float) -> Tensor:
+    """``u_null + w (u_cond - u_null)`` as one ``lerp`` (one kernel instead of three)."""
+    return torch.lerp(u_null, u_cond, w)
+
+
+_NULL_MASKS: dict[tuple[int, torch.device], Tensor] = {}
+
+
+def _null_mask(b: int, device: torch.device) -> Tensor:
+    """The ``2B`` null mask of a stacked batch (``False`` x B, then ``True`` x B), built once per size and device.
+
+    Nets read it and never write it (the contract of :mod:`gf.nets.base`), so one tensor serves every call.
+    """
+    key = (b, torch.device(device))
+    mask = _NULL_MASKS.get(key)
+    if mask is None:
+        if len(_NULL_MASKS) >= 64:
+            _NULL_MASKS.clear()
+        mask = torch.zeros(2 * b, dtype=torch.bool, device=device)
+        mask[b:] = True
+        _NULL_MASKS[key] = mask
+    return mask
+
+
+def _two_pass(net: Callable[..., Tensor], t: Tensor, x: Tensor, cond: Any, w: Tensor | float) -> Tensor:
+    """The guided field from a conditional and a null forward of ``B`` samples each."""
+    if accepts_null_mask(net):  # the null pass keeps the condition's structure (e.g. padding masks)
+        u_null = net(t, x, cond, null_mask=torch.ones(x.shape[0], dtype=torch.bool, device=x.device))
+    else:
+        u_null = net(t, x, None)
+    return _mix(net(t, x, cond), u_null, w)
+
+
 def guided_velocity(
-    net: Callable[..., Tensor], t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor | GuidanceSchedule = 1.0
+    net: Callable[..., Tensor], t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor | GuidanceSchedule = 1.0,
+    batched: bool | str | None = None,
 ) -> Tensor:
     """The guided field ``(1 - w) u(t, x, null) + w u(t, x, cond)`` with ``w = guidance`` (``w = 1``: unguided).
 
     ``t`` is a scalar or ``(B,)`` tensor; ``guidance`` a float, a per-sample ``(B,)`` tensor or a
     :class:`gf.schedules.GuidanceSchedule` ``w(t)``, evaluated at ``t``. With a scalar ``w = 1`` only the
-    conditional field is evaluated, with ``w = 0`` (or ``cond=None``) only the null one; otherwise both come
-    from a single forward pass on ``2B`` stacked samples.
+    conditional field is evaluated, with ``w = 0`` (or ``cond=None``) only the null one; otherwise both, from a
+    single forward pass on ``2B`` stacked samples (``batched=True``), from two passes of ``B`` (``False``), or as
+    :func:`choose_batched` decides (``"auto"``; ``None``: the process default, see the module docstring).
     """
     guidance = weight_at(guidance, t)
     scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
@@ -171,15 +330,63 @@ def guided_velocity(
     if not accepts_null_mask(net):  # a plain net(t, x, cond): two passes, still one evaluation of the field
         u_null = net(t, x, None)
         return u_null + w * (net(t, x, cond) - u_null)
+    use_batched, cache, key = _use_batched(net, x, batched)
+    if not use_batched:
+        return _two_pass(net, t, x, cond, w)
+    return _batched_guided(net, t, x, stack_conditions(cond), _null_mask(b, x.device), w, cache, key)
+
+
+def _batched_guided(net, t, x: Tensor, cond2: Any, null_mask: Tensor, w: Tensor, cache, key) -> Tensor:
+    """One ``2B`` forward (``cond2``: the condition stacked twice, ``null_mask``: the null half) mixed with ``w``;
+    records the forward's FLOPs per sample in ``cache[key]`` when a cache is given (the ``batched="auto"`` rule)."""
+    b = x.shape[0]
     t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
     if t.ndim == 1 and t.numel() == 1 and b != 1:
         t = t.reshape(())
     t2 = torch.cat([t, t], dim=0) if t.ndim == 1 else t
-    null_mask = torch.zeros(2 * b, dtype=torch.bool, device=x.device)
-    null_mask[b:] = True
-    out = net(t2, torch.cat([x, x], dim=0), stack_conditions(cond), null_mask=null_mask)
-    u_cond, u_null = out[:b], out[b:]
-    return u_null + w * (u_cond - u_null)
+    x2 = torch.cat([x, x], dim=0)
+    if cache is None:
+        out = net(t2, x2, cond2, null_mask=null_mask)
+    else:
+        out, flops = _counted_call(lambda: net(t2, x2, cond2, null_mask=null_mask))
+        cache[key] = None if flops is None else flops / (2 * b)
+    return _mix(out[:b], out[b:], w)
+
+
+class GuidedField:
+    """The guided field of one solve, ``field(t, x) = guided_velocity(net, t, x, cond, guidance, batched)``, with
+    the part that does not change from one evaluation to the next (the stacked ``2B`` condition: one
+    concatenation per tensor of the condition, per evaluation, in :func:`guided_velocity`) built once. A drop-in for ``lambda t, x: guided_velocity(...)`` in
+    :func:`gf.solvers.odeint` (``bench/sampler_overhead.py`` measures the two side by side).
+    """
+
+    def __init__(self, net: Callable[..., Tensor], cond: Any, guidance: float | Tensor | GuidanceSchedule = 1.0,
+                 batched: bool | str | None = None) -> None:
+        self.net, self.cond, self.guidance, self.batched = net, cond, guidance, batched
+        self._stacked: tuple[int, Any, Tensor] | None = None
+
+    def _stack(self, b: int, device: torch.device) -> tuple[Any, Tensor]:
+        if self._stacked is None or self._stacked[0] != b or self._stacked[2].device != device:
+            self._stacked = (b, stack_conditions(self.cond), _null_mask(b, device))
+        return self._stacked[1], self._stacked[2]
+
+    def __call__(self, t: Tensor, x: Tensor) -> Tensor:
+        net, cond = self.net, self.cond
+        guidance = weight_at(self.guidance, t)
+        scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
+        if cond is None or (scalar_w and float(guidance) == 0.0):
+            return net(t, x, None)
+        if scalar_w and float(guidance) == 1.0:
+            return net(t, x, cond)
+        if not accepts_null_mask(net):
+            return guided_velocity(net, t, x, cond, guidance, self.batched)
+        b = x.shape[0]
+        w = _as_weight(guidance, x)
+        use_batched, cache, key = _use_batched(net, x, self.batched)
+        if not use_batched:
+            return _two_pass(net, t, x, cond, w)
+        cond2, null_mask = self._stack(b, x.device)
+        return _batched_guided(net, t, x, cond2, null_mask, w, cache, key)
 
 
 def from_diffusers_scale(guidance_scale: float) -> float:

@@ -17,6 +17,12 @@ averaged weights in for validation, copies them in when training ends, and write
 them to the checkpoint's ``state_dict`` (raw weights under ``current_model_state``),
 so ``GuidedFlowModule.load_from_checkpoint(path)`` yields the EMA weights and
 ``--ckpt_path`` resumes both.
+
+Resume is exact: every training step seeds torch from (seed, step, batch, rank) (:meth:`on_train_batch_start`,
+:mod:`gf.step_rng`), so no RNG state has to be saved; the optimizer, the EMA, the loop counters and (with the
+stateful loaders of ``datamodules.loaders``) the position in the epoch come back from the checkpoint.
+A non-finite loss stops training with an error naming the step and the batch, or is skipped and counted
+(``nonfinite``, :meth:`guard_loss`).
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import importlib
 import inspect
 import os
 import warnings
+from contextvars import ContextVar
 from typing import Any, Sequence
 
 import torch
@@ -33,14 +40,19 @@ from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 
+from gf.checkpoint import check_state_dict, read_checkpoint, resolve_checkpoint, trusted
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
+from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
 from gf.schedules import GuidanceSchedule, parse_guidance
-from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, odeint
+from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_method, check_steps, odeint
+from gf.step_rng import seed_torch, step_seed
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
 
 _INSTANTIATOR = "lightning.pytorch.cli.instantiate_module"
+# (checkpoint path, strict) of the load_from_checkpoint in progress, for on_load_checkpoint's check
+_LOADING: ContextVar[tuple[Any, bool | None] | None] = ContextVar("gf_loading_checkpoint", default=None)
 
 
 def unpack_batch(batch: Any) -> tuple[Tensor, Any]:
@@ -91,8 +103,12 @@ def _class_spec(obj: Any) -> dict[str, Any] | None:
 def _factory_spec(factory: Any) -> dict[str, Any] | None:
     """``{"class_path", "init_args"}`` for an optimizer/LR-scheduler factory given as a class or a partial of one."""
     kwargs: dict[str, Any] = {}
-    if isinstance(factory, functools.partial) and not factory.args:
-        factory, kwargs = factory.func, dict(factory.keywords)
+    if isinstance(factory, functools.partial):
+        inner = _jsonargparse_class(factory)
+        if inner is not None:  # the CLI's OptimizerCallable, rebuilt from the checkpoint by load_from_checkpoint
+            factory, kwargs = inner, dict(factory.keywords)
+        elif not factory.args:
+            factory, kwargs = factory.func, dict(factory.keywords)
     if not isinstance(factory, type):
         return None
     if not all(isinstance(v, (int, float, str, bool, type(None), list, tuple)) for v in kwargs.values()):
@@ -100,11 +116,45 @@ def _factory_spec(factory: Any) -> dict[str, Any] | None:
     return {"class_path": f"{factory.__module__}.{factory.__qualname__}", "init_args": kwargs}
 
 
-def _recorded_class(checkpoint_path: Any, cls: type) -> type:
-    """The module class named by a checkpoint's ``_class_path`` hyper-parameter (``cls`` when absent)."""
+def _jsonargparse_class(factory: functools.partial) -> type | None:
+    """The class of a factory made by jsonargparse (the CLI's ``OptimizerCallable``/``LRSchedulerCallable``):
+    ``partial(call_without_instantiate_context, <instantiator>, <class>, **init_args)``; ``None`` for others."""
+    func = factory.func
+    if not (getattr(func, "__module__", "") or "").startswith("jsonargparse"):
+        return None
+    if getattr(func, "__name__", "") != "call_without_instantiate_context" or len(factory.args) != 2:
+        return None
+    cls = factory.args[1]
+    return cls if isinstance(cls, type) else None
+
+
+def _detached_factory(factory: Any) -> Any:
+    """``functools.partial(cls, **kwargs)`` for a factory jsonargparse made for an optimizer / LR-scheduler class.
+
+    LightningCLI hands such arguments over as ``partial(call_without_instantiate_context, ClassInstantiator, cls,
+    **kwargs)``, and the instantiator holds the whole CLI: its config, the trainer, the data module (with any data
+    held in memory) and, under DDP, the launcher's process handles. ``EMAWeightAveraging`` deep-copies the module,
+    so it would copy all of that, or fail (``cannot pickle '_thread.lock' object`` under DDP). When no custom
+    instantiator applies to ``cls``, calling ``cls(**kwargs)`` is what the instantiator does anyway.
+    """
+    cls = _jsonargparse_class(factory) if isinstance(factory, functools.partial) else None
+    if cls is None:
+        return factory
+    for (target, subclasses), _ in getattr(factory.args[0], "instantiators", {}).items():
+        if cls is target or (subclasses and isinstance(target, type) and issubclass(cls, target)):
+            return factory  # a custom instantiator for this class: keep it
+    return functools.partial(cls, **factory.keywords)
+
+
+def _recorded_class(checkpoint_path: Any, cls: type, trust: bool | None = None) -> type:
+    """The module class named by a checkpoint's ``_class_path`` hyper-parameter (``cls`` when absent).
+
+    Reads the checkpoint with :func:`gf.checkpoint.read_checkpoint` (memory-mapped: the tensors are not read), so a
+    missing, truncated, corrupted or unsafe file fails here with one line.
+    """
     if not isinstance(checkpoint_path, (str, os.PathLike)):
         return cls
-    ckpt = torch.load(checkpoint_path, map_location="cpu", mmap=True, weights_only=True)
+    ckpt = read_checkpoint(checkpoint_path, map_location="cpu", trust=trust, mmap=True)
     path = (ckpt.get("hyper_parameters") or {}).get("_class_path")
     if not path:
         return cls
@@ -130,7 +180,14 @@ class GuidedFlowModule(LightningModule):
         data_shape: shape of one sample; inferred from the first training batch when not given.
         sample_guidance, sample_steps, sample_solver: defaults for :meth:`sample` (and ``predict``);
             ``sample_guidance`` is a weight or a schedule spec (:func:`gf.schedules.parse_guidance`).
+        nonfinite: what a non-finite training loss does: ``"error"`` stops training with a
+            ``FloatingPointError`` naming the step and the batch's source; ``"skip"`` skips the batch (no
+            backward, no weight change) and counts it in ``nonfinite_skipped`` (logged as
+            ``train/nonfinite_skipped``, kept in checkpoints). See :meth:`guard_loss`.
     """
+
+    #: samplers this class has beyond :data:`gf.solvers.METHODS` (``DiffusionModule``: ddpm, ddim)
+    extra_solvers: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -143,21 +200,37 @@ class GuidedFlowModule(LightningModule):
         sample_guidance: float | str = 1.0,
         sample_steps: int = 10,
         sample_solver: str = "euler",
+        nonfinite: str = "error",
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
             raise ValueError(f"p_uncond must be in [0, 1], got {p_uncond}")
+        check_mode(nonfinite)
+        try:  # a misspelled solver or a step count of 0 fails here, not at the first sample
+            check_method(sample_solver, self.extra_solvers)
+        except ValueError as e:
+            raise ValueError(f"{type(self).__name__} sample_solver: {e}") from None
+        check_steps(sample_steps, f"{type(self).__name__} sample_steps")
         self._save_hparams()
         self.net = net
         self.scheduler = scheduler if scheduler is not None else CondOTScheduler()
         self.path = AffineGaussianPath(self.scheduler)
         self.p_uncond = float(p_uncond)
-        self.optimizer_factory = optimizer
-        self.lr_scheduler_factory = lr_scheduler
+        self.optimizer_factory = _detached_factory(optimizer)
+        self.lr_scheduler_factory = _detached_factory(lr_scheduler)
         self.data_shape = tuple(data_shape) if data_shape is not None else None
-        self.sample_guidance = parse_guidance(sample_guidance)
+        try:
+            self.sample_guidance = parse_guidance(sample_guidance)
+        except ValueError as e:
+            raise ValueError(f"{type(self).__name__} sample_guidance: {e}") from None
         self.sample_steps, self.sample_solver = sample_steps, sample_solver
         self.last_nfe: int | None = None
+        self.nonfinite = nonfinite
+        self.nonfinite_skipped = 0  # batches skipped for a non-finite loss (nonfinite="skip"), checkpointed
+        self.rng_seed: int | None = None  # base of the per-step seeds (on_train_batch_start), checkpointed
+        self.skipping_step = False  # this training step's loss was non-finite and the step is skipped
+        self._drop_update = False  # DDP skip: the optimizer step must discard the gradients
+        self._rng_seed_loaded: int | None = None
 
     # --- hyper-parameters: enough to rebuild the module from a checkpoint alone -------------------------------
 
@@ -203,16 +276,25 @@ class GuidedFlowModule(LightningModule):
 
     @classmethod
     def load_from_checkpoint(cls, checkpoint_path, map_location=None, hparams_file=None, strict=None,
-                             weights_only=None, **kwargs):
+                             weights_only=None, trust: bool | None = None, **kwargs):
         """Rebuild the module from ``checkpoint_path`` alone, as the class recorded in it (a subclass of ``cls``).
 
-        The state dict holds the EMA weights when training used ``EMAWeightAveraging``.
+        The state dict holds the EMA weights when training used ``EMAWeightAveraging``. The file is read with
+        ``torch.load(weights_only=True)`` unless ``trust`` (``None``: ``GF_TRUST_CHECKPOINT``, which
+        ``--trust-checkpoint`` sets); ``weights_only`` is ignored (trusting a file is the user's call). A bad file,
+        or one of another model or shape, raises :class:`gf.checkpoint.CheckpointError` with one line.
         """
-        target = _recorded_class(checkpoint_path, cls)
-        return LightningModule.load_from_checkpoint.__func__(
-            target, checkpoint_path, map_location=map_location, hparams_file=hparams_file, strict=strict,
-            weights_only=weights_only, **kwargs,
-        )
+        target = _recorded_class(checkpoint_path, cls, trust=trust)
+        if isinstance(checkpoint_path, (str, os.PathLike)):
+            checkpoint_path = resolve_checkpoint(checkpoint_path)
+        token = _LOADING.set((checkpoint_path, strict))
+        try:
+            return LightningModule.load_from_checkpoint.__func__(
+                target, checkpoint_path, map_location=map_location, hparams_file=hparams_file, strict=strict,
+                weights_only=not trusted(trust), **kwargs,
+            )
+        finally:
+            _LOADING.reset(token)
 
     # --- training ----------------------------------------------------------------------------------------------
 
@@ -261,21 +343,90 @@ class GuidedFlowModule(LightningModule):
         return (err * free).sum() / free.sum().clamp(min=1.0)
 
     def on_train_start(self) -> None:
-        # seed_everything gives every rank the same seed; offset it so that the t, x0 and dropout draws of
-        # different ranks are independent (the data already differ through the distributed sampler)
-        if self.trainer.world_size > 1:
-            torch.manual_seed((torch.initial_seed() + 1_000_003 * self.trainer.global_rank) % 2**63)
+        """Fix the base of the per-step seeds: the checkpoint's when resuming (``--ckpt_path``), else
+        ``PL_GLOBAL_SEED`` (``seed_everything``), else this process's initial seed."""
+        if self._rng_seed_loaded is not None and self.trainer.ckpt_path is not None:
+            self.rng_seed = self._rng_seed_loaded
+        elif os.environ.get("PL_GLOBAL_SEED") is not None:
+            self.rng_seed = int(os.environ["PL_GLOBAL_SEED"])
+        else:
+            self.rng_seed = torch.initial_seed()
+        if self.trainer.world_size > 1:  # one base on every rank (the checkpoint keeps rank 0's), so a resume
+            self.rng_seed = int(self.trainer.strategy.broadcast(self.rng_seed, src=0))  # re-draws what each drew
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> int | None:
+        """Seed torch (CPU and CUDA) for this step from ``(rng_seed, global_step, batch_idx, global_rank)``.
+
+        Why: every random draw of a step (``t``, ``x0``, condition dropout, network dropout) is then a function
+        of the seed, the step and the rank alone, so a run resumed from a checkpoint draws exactly what the
+        uninterrupted run drew, without saving RNG state; ranks draw independently (their data already differ
+        through the distributed sampler). The mixing is :func:`gf.step_rng.step_seed`. Subclasses that
+        override this hook must call ``super().on_train_batch_start(batch, batch_idx)``.
+        """
+        if self.rng_seed is None:  # the hook called outside fit (e.g. a test driving the module by hand)
+            self.rng_seed = int(os.environ.get("PL_GLOBAL_SEED", 0))
+        rank = self.trainer.global_rank if self._trainer is not None else 0
+        seed_torch(step_seed(self.rng_seed, self.global_step, batch_idx, rank))
+        return None
 
     def _record_shape(self, x1: Tensor) -> None:
         if self.data_shape is None:
             self.data_shape = tuple(x1.shape[1:])
 
-    def training_step(self, batch: Any, batch_idx: int) -> Tensor:
+    def training_step(self, batch: Any, batch_idx: int) -> Tensor | None:
         x1, cond = unpack_batch(batch)
         self._record_shape(x1)
-        loss = self.loss(x1, cond)
-        self.log("train/loss", loss, prog_bar=True, batch_size=x1.shape[0])
+        loss = self.guard_loss(self.loss(x1, cond), batch, batch_idx)
+        if not self.skipping_step:
+            self.log("train/loss", loss, prog_bar=True, batch_size=x1.shape[0])
         return loss
+
+    def guard_loss(self, loss: Tensor, batch: Any, batch_idx: int) -> Tensor | None:
+        """``loss`` when it is finite; else raise or skip, as ``nonfinite`` says. Every ``training_step`` ends with
+        ``return self.guard_loss(loss, batch, batch_idx)`` and logs its losses only when ``not self.skipping_step``.
+
+        ``"error"``: a :class:`gf.nonfinite.NonFiniteLossError` (a ``FloatingPointError``) whose one-line message
+        names the global step, epoch, batch index, rank, the data module and its data location, and the per-sample
+        source keys of a dict batch (:func:`gf.nonfinite.nonfinite_message`).
+
+        ``"skip"``: ``skipping_step`` is set, ``nonfinite_skipped`` grows by one, and the optimizer step drops the
+        update (the step counter still advances; the EMA averages the unchanged weights; with gradient
+        accumulation the whole accumulated step is dropped). On one device this returns ``None`` (Lightning then
+        skips backward). Under DDP, where Lightning refuses ``None``, it returns the loss: every rank runs backward
+        (each must join the gradient all-reduce) and :meth:`optimizer_step` then discards the gradients.
+
+        Under DDP the ranks first agree (a max all-reduce of the flag, in both modes): every rank skips the same
+        step or every rank raises (the same message, gathered from the ranks at fault), so none waits forever in a
+        gradient all-reduce the others never join. The check reads one value back from the device each step.
+        """
+        bad = ~torch.isfinite(loss.detach()).all()
+        trainer = self._trainer
+        distributed = trainer is not None and trainer.world_size > 1
+        if distributed:
+            flag = trainer.strategy.reduce(bad.to(torch.float32).reshape(1), reduce_op="max")
+            any_bad = bool(flag.item() > 0)
+        else:
+            any_bad = bool(bad)
+        self.skipping_step = any_bad and self.nonfinite == "skip"
+        if self.nonfinite == "skip":
+            self.nonfinite_skipped += int(any_bad)
+            self.log("train/nonfinite_skipped", float(self.nonfinite_skipped), batch_size=1, reduce_fx="max")
+        if not any_bad:
+            return loss
+        if self.nonfinite == "skip":
+            self._drop_update = True  # optimizer_step discards the gradients of this (accumulated) step
+            return loss if distributed else None
+        message = None
+        if bool(bad):
+            message = nonfinite_message(
+                float(loss.detach().float().flatten()[0]), step=self.global_step, epoch=self.current_epoch,
+                batch_idx=batch_idx, rank=trainer.global_rank if trainer is not None else 0,
+                datamodule=getattr(trainer, "datamodule", None), batch=batch)
+        if distributed:  # every rank raises the same line, naming the rank(s) and batch(es) at fault
+            messages: list[str | None] = [None] * trainer.world_size
+            torch.distributed.all_gather_object(messages, message)
+            message = combine_rank_messages(messages)
+        raise NonFiniteLossError(message)
 
     def _eval_loss(self, batch: Any, batch_idx: int) -> Tensor:
         x1, cond = unpack_batch(batch)
@@ -313,12 +464,40 @@ class GuidedFlowModule(LightningModule):
             return opt
         return {"optimizer": opt, "lr_scheduler": {"scheduler": self.lr_scheduler_factory(opt), "interval": "step"}}
 
+    def optimizer_step(self, epoch: int, batch_idx: int, optimizer, optimizer_closure=None) -> None:
+        """Lightning's step, except that a step :meth:`guard_loss` skipped drops its update: the closure (training
+        step and, under DDP, backward with the gradient all-reduce every rank joins) runs, then the gradients are
+        discarded and the closure reports ``None`` (the optimizer then updates nothing, the AMP scaler does not
+        step). With gradient accumulation, the gradients of the earlier micro-batches go too."""
+        if optimizer_closure is not None and self.nonfinite == "skip":
+            inner = optimizer_closure
+
+            def optimizer_closure():
+                loss = inner()
+                if self._drop_update:
+                    self._drop_update = False
+                    optimizer.zero_grad(set_to_none=True)
+                    return None
+                return loss
+
+        return super().optimizer_step(epoch, batch_idx, optimizer, optimizer_closure)
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["gf_data_shape"] = list(self.data_shape) if self.data_shape is not None else None
+        checkpoint["gf_train_state"] = {"nonfinite_skipped": self.nonfinite_skipped, "rng_seed": self.rng_seed}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # a checkpoint of another model or shape: one line naming the keys, before load_state_dict's traceback
+        loading = _LOADING.get()
+        source, strict = loading if loading is not None else (getattr(self._trainer, "ckpt_path", None), None)
+        strict = self.strict_loading if strict is None else strict
+        if "state_dict" in checkpoint:  # (hooks called by hand on a partial dict have nothing to check)
+            check_state_dict(checkpoint["state_dict"], self.state_dict(), source=source, strict=strict)
         if self.data_shape is None and checkpoint.get("gf_data_shape") is not None:
             self.data_shape = tuple(checkpoint["gf_data_shape"])
+        state = checkpoint.get("gf_train_state") or {}
+        self.nonfinite_skipped = int(state.get("nonfinite_skipped", 0))
+        self._rng_seed_loaded = state.get("rng_seed")
 
     # --- sampling ----------------------------------------------------------------------------------------------
 

@@ -1,6 +1,7 @@
-"""Parsers of comma-separated option values, shared by the ``gf`` command and task plugins.
+"""Parsers of option values, shared by the ``gf`` command and task plugins, and an argparse parser whose
+errors are one line.
 
-They raise :class:`argparse.ArgumentTypeError`, so argparse reports the option name and the bad value.
+The value parsers raise :class:`argparse.ArgumentTypeError`, so argparse reports the option name and the bad value.
 """
 
 from __future__ import annotations
@@ -9,7 +10,27 @@ import argparse
 
 from gf.schedules import parse_guidance
 
-__all__ = ["float_list", "int_list", "str_list", "guidance_list"]
+__all__ = ["OneLineArgumentParser", "positive_int", "float_list", "int_list", "positive_int_list", "solver_name",
+           "str_list", "guidance_list"]
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line, ``PROG: error: MESSAGE (PROG --help lists the options)``,
+    with exit status 2 (argparse's usage block is left out; ``--help`` prints it)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}  ({self.prog} --help lists the options)\n")
+
+
+def positive_int(text: str) -> int:
+    """``"10"`` -> ``10``; an integer >= 1 (a step count, a sample count, a batch size)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
 
 
 def float_list(text: str) -> list[float]:
@@ -26,6 +47,28 @@ def int_list(text: str) -> list[int]:
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def positive_int_list(text: str) -> list[int]:
+    """``"10,20"`` -> ``[10, 20]``, each >= 1 (step counts, NFE budgets)."""
+    values = int_list(text)
+    bad = [v for v in values if v < 1]
+    if bad or not values:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 1, got {text!r}")
+    return values
+
+
+def solver_name(text: str) -> str:
+    """A sampler name: one of :data:`gf.solvers.METHODS`, or ``ddpm``/``ddim`` (diffusion checkpoints)."""
+    from gf.diffusion import DIFFUSION_SAMPLERS
+    from gf.solvers import METHODS
+
+    if text not in METHODS + DIFFUSION_SAMPLERS:
+        raise argparse.ArgumentTypeError(
+            f"unknown solver {text!r}; known solvers: {', '.join(METHODS)} (diffusion checkpoints also "
+            f"{', '.join(DIFFUSION_SAMPLERS)})"
+        )
+    return text
 
 
 def str_list(text: str) -> list[str]:

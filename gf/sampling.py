@@ -13,10 +13,13 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from gf.checkpoint import resolve_checkpoint  # re-exported: gf.sampling.resolve_checkpoint
+from gf.distributed import DistContext, gather_ordered, split_indices
 from gf.nets.embeddings import ClassEmbedding
 from gf.schedules import guidance_label, parse_guidance
 
-__all__ = ["resolve_checkpoint", "load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep", "save_samples"]
+__all__ = ["resolve_checkpoint", "load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep",
+           "batch_seed", "save_samples"]
 
 
 def default_device() -> torch.device:
@@ -24,35 +27,18 @@ def default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """``path`` itself for a file; for a directory its newest ``last*.ckpt`` (else newest ``*.ckpt``).
-
-    A run directory (``trainer.default_root_dir``) with no checkpoint of its own resolves through its ``checkpoints/``.
-    """
-    path = Path(path)
-    if path.is_file():
-        return path
-    if path.is_dir() and not any(path.glob("*.ckpt")) and (path / "checkpoints").is_dir():
-        path = path / "checkpoints"
-    if path.is_dir():
-        for pattern in ("last*.ckpt", "*.ckpt"):
-            found = sorted(path.glob(pattern), key=lambda p: p.stat().st_mtime)
-            if found:
-                return found[-1]
-        raise FileNotFoundError(f"no .ckpt file in directory {path}")
-    raise FileNotFoundError(f"checkpoint not found: {path}")
-
-
-def load_module(ckpt: str | Path, device: torch.device | str | None = None):
+def load_module(ckpt: str | Path, device: torch.device | str | None = None, trust: bool | None = None):
     """Load a :class:`gf.module.GuidedFlowModule` (or subclass) from ``ckpt`` alone; yields the EMA weights.
 
-    ``ckpt`` may be a directory: its newest ``last*.ckpt`` is used (see :func:`resolve_checkpoint`).
+    ``ckpt`` may be a directory: its newest ``last*.ckpt`` is used (see :func:`resolve_checkpoint`). It is read
+    with ``weights_only=True`` unless ``trust`` (``None``: ``GF_TRUST_CHECKPOINT``, set by ``--trust-checkpoint``);
+    a bad file raises :class:`gf.checkpoint.CheckpointError` with one line.
     """
     from gf.module import GuidedFlowModule
 
     ckpt = resolve_checkpoint(ckpt)
     device = torch.device(device) if device is not None else default_device()
-    module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device)
+    module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device, trust=trust)
     return module.to(device).eval()
 
 
@@ -82,6 +68,13 @@ class SweepResult:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+def batch_seed(seed: int, batch: int) -> int:
+    """The seed of batch ``batch``'s generator for stochastic samplers (DDPM): a function of the seed and the
+    batch index only, the same for every guidance weight, so that a batch samples the same whichever rank (or
+    loop order) computes it. Batch 0 keeps ``seed + 1``, the seed of earlier versions' single generator."""
+    return int(seed) + 1 + 1_000_003 * int(batch)
+
+
 def sample_sweep(
     module,
     guidance: Sequence,
@@ -93,14 +86,23 @@ def sample_sweep(
     noise_std: float = 1.0,
     batch_size: int = 1024,
     progress: bool | str = False,
-) -> SweepResult:
+    dist: DistContext | None = None,
+) -> SweepResult | None:
     """Sample the same noise under each guidance weight or schedule (so panels differ only by ``w``), in batches.
 
     ``progress`` shows a tqdm bar over weights x batches on stderr (a string is its label).
+
+    ``dist`` (:mod:`gf.distributed`) splits the batches across ranks, round-robin: every rank draws the same
+    starting noise of all ``n`` samples, samples its batches (each with its own generator, :func:`batch_seed`)
+    and rank 0 gathers them in order; it returns the whole sweep, equal to one process's, and the other ranks
+    ``None``. Without ``dist`` (the default, also inside training) this process samples every batch.
     """
+    ctx = dist if dist is not None else DistContext()
     n = cond.shape[0] if cond is not None else num_samples
     if n is None:
         raise ValueError("sample_sweep needs cond or num_samples")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     param = next(module.parameters())
     device = param.device
     shape = module.data_shape
@@ -108,28 +110,38 @@ def sample_sweep(
         raise ValueError("the module does not know its data shape (train it, or set data_shape)")
     g = torch.Generator(device="cpu").manual_seed(seed)
     x0 = noise_std * torch.randn((n, *shape), generator=g, dtype=param.dtype)
-    out, nfes, per_batch = [], [], []
     guidance = [parse_guidance(w) for w in guidance]
-    bar = tqdm(total=len(guidance) * -(-n // batch_size), desc=progress if isinstance(progress, str) else "sampling",
-               unit="batch", disable=not progress, file=sys.stderr, leave=False)
-    for w in guidance:
-        chunks, counts = [], []
-        gen = torch.Generator(device=device).manual_seed(seed + 1)  # for stochastic samplers (DDPM)
-        for i in range(0, n, batch_size):
-            c = cond[i : i + batch_size].to(device) if cond is not None else None
+    starts = list(range(0, n, batch_size))
+    mine = split_indices(len(starts), ctx)
+    bar = tqdm(total=len(guidance) * len(mine), desc=progress if isinstance(progress, str) else "sampling",
+               unit="batch", disable=not progress or not ctx.is_main, file=sys.stderr, leave=False)
+    local = []  # per batch of this rank: (samples per weight, NFE per weight)
+    for b in mine:
+        i = starts[b]
+        c = cond[i : i + batch_size].to(device) if cond is not None else None
+        xs, batch_nfe = [], []
+        for w in guidance:
+            gen = torch.Generator(device=device).manual_seed(batch_seed(seed, b))  # for stochastic samplers (DDPM)
             sol = module.sample(
                 cond=c, guidance=w, steps=steps, solver=solver, x0=x0[i : i + batch_size].to(device),
                 generator=gen, return_solution=True,
             )
-            chunks.append(sol.x.cpu())
-            counts.append((sol.nfe, sol.x.shape[0]))
+            xs.append(sol.x.cpu())
+            batch_nfe.append(sol.nfe)
             bar.set_postfix_str(f"w={guidance_label(w)}, NFE {sol.nfe}")
             bar.update()
-        out.append(torch.cat(chunks))
+        local.append((xs, batch_nfe))
+    bar.close()
+    batches = gather_ordered(local, len(starts), ctx)
+    if batches is None:
+        return None
+    out, nfes, per_batch = [], [], []
+    for k in range(len(guidance)):
+        out.append(torch.cat([xs[k] for xs, _ in batches]))
+        counts = [(batch_nfe[k], xs[k].shape[0]) for xs, batch_nfe in batches]
         per_batch.append([c for c, _ in counts])
         nfe_values = {c for c, _ in counts}
-        nfes.append(counts[0][0] if len(nfe_values) == 1 else sum(c * k for c, k in counts) / n)
-    bar.close()
+        nfes.append(counts[0][0] if len(nfe_values) == 1 else sum(c * m for c, m in counts) / n)
     meta = {
         "steps": steps if steps is not None else module.sample_steps,
         "solver": solver if solver is not None else module.sample_solver,

@@ -21,12 +21,19 @@ Specs as strings, for configs and the command line (:func:`parse_guidance`)::
     "interval:2.0:0.2:0.8"   IntervalGuidance(2.0, 0.2, 0.8)
     "linear:3.0:1.0"         LinearGuidance(3.0, 1.0)    (w = 3 at t = 0 down to w = 1 at t = 1)
     "linear:3.0:1.0:0.1:0.9" LinearGuidance(3.0, 1.0, 0.1, 0.9)
+
+**Range of w.** Any finite weight is accepted: ``w = 1`` is unguided, ``w = 0`` the unconditional field, ``w > 1``
+the paper's guidance (its experiments use ``w >= 1``), ``0 < w < 1`` interpolates towards the unconditional
+field, and ``w < 0`` extrapolates away from the condition (negative guidance; outside the paper's range, kept
+for such experiments). NaN and infinite weights are an error naming the value, since they make every sample NaN.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+
+import math
 
 import torch
 from torch import Tensor
@@ -43,6 +50,14 @@ __all__ = [
 
 
 _TOL = 1e-6
+
+
+def _finite(value: float, what: str) -> float:
+    """``value`` as a float; a ``ValueError`` naming ``what`` when it is NaN or infinite."""
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number (w = 1: unguided; w > 1: guided), got {value}")
+    return value
 
 
 class GuidanceSchedule(ABC):
@@ -67,6 +82,9 @@ class ConstantGuidance(GuidanceSchedule):
 
     w: float
 
+    def __post_init__(self) -> None:
+        _finite(self.w, "guidance weight w")
+
     def weight(self, t: float) -> float:
         return float(self.w)
 
@@ -87,6 +105,7 @@ class IntervalGuidance(GuidanceSchedule):
     t_hi: float
 
     def __post_init__(self) -> None:
+        _finite(self.w, "interval guidance weight w")
         if not 0.0 <= self.t_lo <= self.t_hi <= 1.0:
             raise ValueError(f"interval guidance needs 0 <= t_lo <= t_hi <= 1, got t_lo={self.t_lo}, t_hi={self.t_hi}")
 
@@ -108,6 +127,8 @@ class LinearGuidance(GuidanceSchedule):
     t_end: float = 1.0
 
     def __post_init__(self) -> None:
+        _finite(self.w_start, "linear guidance w_start")
+        _finite(self.w_end, "linear guidance w_end")
         if not 0.0 <= self.t_start < self.t_end <= 1.0:
             raise ValueError(f"linear guidance needs 0 <= t_start < t_end <= 1, got {self.t_start}, {self.t_end}")
 
@@ -127,19 +148,26 @@ _KINDS = {"interval": (IntervalGuidance, (3,)), "linear": (LinearGuidance, (2, 4
 def parse_guidance(spec: "str | float | int | Tensor | GuidanceSchedule"):
     """A guidance given as a number, a per-sample tensor, a schedule, or a spec string (see the module doc).
 
-    Numbers and ``"2.0"`` come back as a ``float``; other strings as a :class:`GuidanceSchedule`.
+    Numbers and ``"2.0"`` come back as a ``float``; other strings as a :class:`GuidanceSchedule`. A NaN or
+    infinite weight is a ``ValueError`` (any finite weight is accepted; see the module doc).
     """
-    if isinstance(spec, (GuidanceSchedule, Tensor)):
+    if isinstance(spec, GuidanceSchedule):
+        return spec
+    if isinstance(spec, Tensor):
+        if spec.is_floating_point() and not bool(torch.isfinite(spec).all()):
+            raise ValueError("per-sample guidance weights must be finite, got a tensor with NaN or inf entries")
         return spec
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
-        return float(spec)
+        return _finite(spec, "guidance weight w")
     if not isinstance(spec, str):
         raise TypeError(f"guidance must be a number, a tensor, a GuidanceSchedule or a spec string, got {spec!r}")
     text = spec.strip()
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         pass
+    else:
+        return _finite(value, f"guidance weight {spec!r}")
     kind, *fields = text.split(":")
     if kind not in _KINDS:
         raise ValueError(

@@ -23,6 +23,7 @@ coordinates equal their values at every step and at the end.
 
 from __future__ import annotations
 
+import numbers
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -41,6 +42,8 @@ __all__ = [
     "FIXED_STEP_SOLVERS",
     "ADAPTIVE_METHODS",
     "METHODS",
+    "check_steps",
+    "check_method",
     "nfe_of",
     "odeint",
 ]
@@ -69,7 +72,10 @@ class Known:
 
     def zero(self, u: Tensor) -> Tensor:
         """Zero the velocity of the known coordinates."""
-        return torch.where(self.mask, torch.zeros((), dtype=u.dtype, device=u.device), u)
+        z = self.__dict__.get("_zero")  # one 0-dim zero per solve, not one (a kernel on a GPU) per evaluation
+        if z is None or z.dtype != u.dtype or z.device != u.device:
+            z = self.__dict__["_zero"] = torch.zeros((), dtype=u.dtype, device=u.device)
+        return torch.where(self.mask, z, u)
 
     @classmethod
     def of(cls, known: "Known | tuple[Tensor, Tensor] | None", like: Tensor) -> "Known | None":
@@ -168,6 +174,30 @@ ADAPTIVE_METHODS: tuple[str, ...] = ("dopri5", "dopri8", "bosh3", "fehlberg2", "
 METHODS: tuple[str, ...] = tuple(FIXED_STEP_SOLVERS) + ADAPTIVE_METHODS
 
 
+def check_steps(steps, what: str = "steps") -> int:
+    """``steps`` as an ``int`` >= 1; a ``ValueError`` naming ``what`` for 0, negatives, fractions, bools or text."""
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Real):
+        raise ValueError(f"{what} must be an integer >= 1, got {steps!r}")
+    if isinstance(steps, numbers.Integral):
+        value = int(steps)
+    elif float(steps).is_integer():  # 10.0 from a YAML or a division
+        value = int(steps)
+    else:
+        raise ValueError(f"{what} must be an integer >= 1, got {steps!r}")
+    if value < 1:
+        raise ValueError(f"{what} must be an integer >= 1, got {steps!r}")
+    return value
+
+
+def check_method(method: str, extra: Sequence[str] = ()) -> str:
+    """``method`` when it is a known solver (or in ``extra``); else a ``ValueError`` listing the known ones."""
+    known = tuple(extra) + METHODS
+    if method not in known:
+        kind = "solver" if extra else "ODE method"
+        raise ValueError(f"unknown {kind} {method!r}; known solvers: {', '.join(known)}")
+    return method
+
+
 def nfe_of(method: str, steps: int) -> int:
     """The NFE a fixed-step ``method`` uses for ``steps`` steps: ``steps x stages``."""
     if method not in FIXED_STEP_SOLVERS:
@@ -180,12 +210,15 @@ class _CountingField:
 
     def __init__(self, fn: VelocityFn, known: Known | None) -> None:
         self.fn, self.known, self.nfe = fn, known, 0
+        self.applied: Tensor | None = None  # the state the solver loop has just reset (no second reset needed)
 
     def __call__(self, t: Tensor, x: Tensor) -> Tensor:
         self.nfe += 1
         if self.known is None:
             return self.fn(t, x)
-        return self.known.zero(self.fn(t, self.known.apply(x)))
+        if x is not self.applied:
+            x = self.known.apply(x)
+        return self.known.zero(self.fn(t, x))
 
 
 def _time_grid(x0: Tensor, method: str, steps: int | None, t_grid: Tensor | Sequence[float] | None) -> Tensor:
@@ -201,9 +234,10 @@ def _time_grid(x0: Tensor, method: str, steps: int | None, t_grid: Tensor | Sequ
         return grid
     if method in ADAPTIVE_METHODS:
         return torch.tensor([0.0, 1.0], dtype=x0.dtype, device=x0.device)
-    if steps is None or int(steps) < 1:
-        raise ValueError(f"fixed-step method {method!r} needs steps >= 1 (or a t_grid), got steps={steps}")
-    return torch.linspace(0.0, 1.0, int(steps) + 1, dtype=x0.dtype, device=x0.device)
+    if steps is None:
+        raise ValueError(f"fixed-step method {method!r} needs steps >= 1 (or a t_grid), got steps=None")
+    steps = check_steps(steps, f"steps of the fixed-step method {method!r}")
+    return torch.linspace(0.0, 1.0, steps + 1, dtype=x0.dtype, device=x0.device)
 
 
 def odeint(
@@ -223,8 +257,7 @@ def odeint(
     times (default ``[0, 1]``) and ``steps`` must be ``None``. ``known`` is a :class:`Known` or a
     ``(mask, values)`` pair, moved to ``x0``'s device and dtype. Returns an :class:`ODESolution` with the exact NFE.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown ODE method {method!r}; choose one of {', '.join(METHODS)}")
+    check_method(method)
     if method in ADAPTIVE_METHODS and steps is not None:
         raise ValueError(f"adaptive method {method!r} chooses its own steps; pass steps=None (use atol/rtol)")
     grid = _time_grid(x0, method, steps, t_grid)
@@ -235,11 +268,14 @@ def odeint(
     if method in FIXED_STEP_SOLVERS:
         solver = FIXED_STEP_SOLVERS[method]
         states = [x] if return_trajectory else None
+        hs = grid[1:] - grid[:-1]  # the step sizes at once: no subtraction (a kernel on a GPU) per step
+        if known is not None:
+            field.applied = x
         for i in range(grid.numel() - 1):
-            t, h = grid[i], grid[i + 1] - grid[i]
+            t, h = grid[i], hs[i]
             x = solver.step(field, t, x, h)
             if known is not None:
-                x = known.apply(x)
+                x = field.applied = known.apply(x)
             if states is not None:
                 states.append(x)
         traj = torch.stack(states) if states is not None else None

@@ -92,10 +92,17 @@ def _rows(res: Path, mode: str) -> list[dict]:
     return json.loads(_prefix(res, mode).with_name(_prefix(res, mode).name + ".json").read_text())
 
 
-def _exit_message(argv) -> str:
+def _exit_message(argv, capsys) -> str:
+    """The one line that ``gf`` prints on stderr for an input error (it exits 1 after printing it)."""
+    capsys.readouterr()
     with pytest.raises(SystemExit) as e:
         main(argv)
-    return str(e.value.code)
+    if isinstance(e.value.code, str):  # sys.exit(message): Python prints it and exits 1
+        return e.value.code
+    assert e.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err, "no error message on stderr"
+    return err[-1]
 
 
 # ----------------------------------------------------------------------------------------------- gf fit
@@ -105,7 +112,7 @@ def test_fit_writes_a_checkpoint_with_the_data_metadata(run, corpus):
     assert ckpts, list(run.rglob("*"))
     last = run / "checkpoints" / "last.ckpt"
     assert last.is_file()
-    ckpt = torch.load(last, weights_only=False, map_location="cpu")
+    ckpt = torch.load(last, weights_only=True, map_location="cpu")  # plain dicts, lists, tensors
     assert ckpt["global_step"] == 4
     meta = ckpt["gf_tts"]["meta"]
     for key in ("frontend", "vocab", "mel_mean", "mel_std", "manifest"):
@@ -195,18 +202,18 @@ def test_evaluate_texts_file(run, tmp_path):
     (["--mode", "nonsense"], "nonsense"),
     (["--nfe", "5", "--solver", "midpoint"], "--nfe 5"),
 ])
-def test_evaluate_bad_options(run, tmp_path, argv, needle):
-    msg = _exit_message(["evaluate", "--task", "tts", "--ckpt", str(run), *argv, "--out", str(tmp_path / "bad")])
+def test_evaluate_bad_options(run, tmp_path, argv, needle, capsys):
+    msg = _exit_message(["evaluate", "--task", "tts", "--ckpt", str(run), *argv, "--out", str(tmp_path / "bad")], capsys)
     assert needle in msg
     if needle == "nonsense":
         assert "--mode" in msg
     assert not list(tmp_path.iterdir())
 
 
-def test_evaluate_missing_checkpoint(tmp_path):
+def test_evaluate_missing_checkpoint(tmp_path, capsys):
     missing = tmp_path / "no_such_run"
     msg = _exit_message(["evaluate", "--task", "tts", "--ckpt", str(missing), "--nfe", "4",
-                         "--out", str(tmp_path / "bad")])
+                         "--out", str(tmp_path / "bad")], capsys)
     assert str(missing) in msg
 
 
@@ -249,6 +256,6 @@ def test_sample_with_prompt(run, corpus, tmp_path):
     assert json.loads(out.with_suffix(".txt").read_text())["prompt"] == str(prompt)
 
 
-def test_sample_task_without_its_own_sampler():
-    msg = _exit_message(["sample", "--task", "image", "--ckpt", "x"])
+def test_sample_task_without_its_own_sampler(capsys):
+    msg = _exit_message(["sample", "--task", "image", "--ckpt", "x"], capsys)
     assert "no sampler of its own" in msg and "image" in msg

@@ -2,7 +2,8 @@
 # The offline-RL results (README "Offline RL"), on hopper data made here, with the CPU configs.
 #   bash tools/rl_results.sh data        # hopper medium + medium-replay (PPO 200k steps, 200k transitions; ~6 min)
 #   bash tools/rl_results.sh train       # flow + diffusion on hopper-medium, flow on hopper-medium-replay (seed 0)
-#   SEED=1 bash tools/rl_results.sh train   # another training seed (runs/d4rl/*_s1)
+#   SEED=1 bash tools/rl_results.sh train   # another training seed (runs/d4rl/*_s1); CONFIGS="hopper_medium_flow" picks configs
+#   bash tools/rl_results.sh seeds       # the guidance tables over training seeds 0,1,2 (mean and spread across seeds)
 #   bash tools/rl_results.sh guidance    # normalized return vs w in 1..3 (tab:guidance_rl), next to the data's
 #   bash tools/rl_results.sh steps       # return vs K for flow euler/midpoint and DDPM/DDIM (fig:locomotion_diffusion_step_comparison)
 #   bash tools/rl_results.sh speed       # ms per plan vs K at batch 20 and the speedup at equal return (fig:locomotion_time_comparison)
@@ -27,7 +28,7 @@ case "${1:-guidance}" in
     $PY tools/make_d4rl_dataset.py --env Hopper-v5 --kind medium-replay --seed 0 --transitions 200000 --out data/d4rl/hopper-medium-replay-s0.hdf5
     ;;
   train)
-    for cfg in hopper_medium_flow hopper_medium_diffusion hopper_medium_replay_flow; do
+    for cfg in ${CONFIGS:-hopper_medium_flow hopper_medium_diffusion hopper_medium_replay_flow}; do
       [ -f "$(run $cfg)/checkpoints/last.ckpt" ] && continue
       $GF fit -c configs/d4rl/${cfg}_cpu.yaml --seed_everything "$SEED" --trainer.default_root_dir "$(run $cfg)"
     done
@@ -79,9 +80,22 @@ case "${1:-guidance}" in
     $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5,0.9 --guidance 1.0,2.0 \
       --steps 10 --solver euler --noise-std 0.1,1.0 --out results/rl/hopper_medium_rtg_noise$SUF --resume
     ;;
+  seeds)  # hopper-medium flow over training seeds 0,1,2: train the missing seeds, run both guidance settings, aggregate
+    for s in ${SEEDS:-0 1 2}; do
+      suf=$([ "$s" = 0 ] && echo "" || echo "_s$s")
+      d=runs/d4rl/hopper_medium_flow_cpu$suf
+      [ -f "$d/checkpoints/last.ckpt" ] || $GF fit -c configs/d4rl/hopper_medium_flow_cpu.yaml --seed_everything "$s" --trainer.default_root_dir "$d"
+      $GF evaluate --task rl --ckpt "$d" --episodes "$EP" --rtg 0.8 --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler \
+        --noise-std 1.0 --out results/rl/hopper_medium_guidance$suf --resume
+      $GF evaluate --task rl --ckpt "$d" --episodes "$EP" --rtg 0.5 --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler \
+        --noise-std 0.1 --out results/rl/hopper_medium_guidance_nu01$suf --resume
+    done
+    $PY tools/rl_seed_table.py results/rl/hopper_medium_guidance results/rl/hopper_medium_guidance_nu01 --seeds ${SEEDS:-0 1 2} \
+      --out results/rl/hopper_medium_guidance_seeds
+    ;;
   plan)
     $PY tools/plot_plan.py --ckpt "$(run hopper_medium_flow)" --data data/d4rl/hopper-medium-s0.hdf5 \
       --rtg 0.8 --guidance 3.0 --out results/rl/hopper_plan.png
     ;;
-  *) echo "usage: $0 data|train|guidance|steps|speed|plan|rtgnoise|diffusion_v" >&2; exit 2 ;;
+  *) echo "usage: $0 data|train|seeds|guidance|steps|speed|plan|rtgnoise|diffusion_v" >&2; exit 2 ;;
 esac

@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gf.checkpoint import read_checkpoint
+
 
 class SmallCNN(nn.Module):
     """conv-conv-pool x2 then a ``feature_dim`` penultimate layer and a linear head."""
@@ -47,7 +49,7 @@ def load_classifier(path: str | Path) -> tuple[SmallCNN, dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"classifier checkpoint not found: {path} (train one with tools/train_classifier.py)")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = read_checkpoint(path, map_location="cpu", keys=())
     missing = [k for k in ("config", "state_dict") if k not in ckpt]
     if missing:
         raise KeyError(f"{path}: missing key(s) {missing}; not a tools/train_classifier.py checkpoint")

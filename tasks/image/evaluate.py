@@ -11,7 +11,8 @@ against the real images of the checkpoint's own DataModule (reference statistics
 ``--ref-cache``). Every row carries its provenance (reference set, sample count, extractor, solver,
 steps, NFE, guidance, seed, checkpoint). Outputs ``{out}.csv``, ``{out}.json``, ``{out}_fid_vs_w.png``
 (``fig:imagenet64`` (a)) and, with several methods, ``{out}_pareto.png`` (best score vs NFE per method,
-``fig:imagenet64_efficiency``). Under ``torch.distributed`` the samples are split across ranks and gathered.
+``fig:imagenet64_efficiency``). Under ``torchrun`` the sampling batches are split across the ranks and gathered
+on rank 0, which computes the metrics and writes the outputs; the rows equal one process's (:mod:`gf.distributed`).
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ import math
 from pathlib import Path
 
 import torch
-import torch.distributed as dist
 from lightning.pytorch import LightningDataModule
 
+from gf.checkpoint import read_checkpoint, trusted
 from gf.parsing import guidance_list, int_list
 from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
+from gf.distributed import broadcast_from_rank0, current
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.schedules import guidance_label
@@ -56,7 +58,7 @@ def method_name(module) -> str:
 
 def load_datamodule(ckpt: Path) -> LightningDataModule:
     """The DataModule a checkpoint was trained on, rebuilt from its saved hyper-parameters."""
-    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    state = read_checkpoint(ckpt, map_location="cpu", mmap=True)
     hp = state.get("datamodule_hyper_parameters")
     if not hp or "_class_path" not in hp:
         raise KeyError(f"{ckpt}: no datamodule class path in 'datamodule_hyper_parameters'; train it with `gf fit`")
@@ -64,31 +66,19 @@ def load_datamodule(ckpt: Path) -> LightningDataModule:
     cls = getattr(importlib.import_module(module_name), name)
     if not (isinstance(cls, type) and issubclass(cls, LightningDataModule)):
         raise TypeError(f"{ckpt}: datamodule class {hp['_class_path']!r} is not a LightningDataModule")
-    return cls.load_from_checkpoint(ckpt, weights_only=True)
+    return cls.load_from_checkpoint(ckpt, weights_only=not trusted())
 
 
-def _distributed() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
+def generate(module, guidance, labels, steps, solver, seed, batch_size, label: str = "sampling", ctx=None):
+    """Samples for ``labels`` at every weight (:func:`gf.sampling.sample_sweep`).
 
-
-def generate(module, guidance, labels, steps, solver, seed, batch_size, label: str = "sampling"):
-    """Samples for ``labels`` at every weight; this rank's share only, gathered to all ranks."""
-    rank, world = _distributed()
-    idx = torch.arange(labels.shape[0])[rank::world]
-    res = sample_sweep(module, guidance, labels[idx], steps=steps, solver=solver, seed=seed + 7919 * rank,
-                       batch_size=batch_size, progress=label if rank == 0 else False)
-    if world == 1:
-        return res
-    gathered = [None] * world
-    dist.all_gather_object(gathered, (idx, res.samples, res.nfe))
-    samples = torch.full((len(guidance), labels.shape[0], *res.samples.shape[2:]), float("nan"))
-    for i, s, _ in gathered:
-        samples[:, i] = s
-    res.samples, res.cond = samples, labels
-    res.nfe = [sum(g[2][k] * len(g[0]) for g in gathered) / labels.shape[0] for k in range(len(guidance))]
-    return res
+    Under ``torchrun`` (``ctx``, default :func:`gf.distributed.current`) the sampling batches are split across the
+    ranks and gathered on rank 0, which gets the whole sweep, equal to one process's (every batch has its own
+    noise and generator); the other ranks get ``None``.
+    """
+    ctx = ctx if ctx is not None else current()
+    return sample_sweep(module, guidance, labels, steps=steps, solver=solver, seed=seed, batch_size=batch_size,
+                        progress=label, dist=ctx)
 
 
 def budgets_of(solver: str, args) -> list[int]:
@@ -136,15 +126,19 @@ class ImageTask(Task):
         if (args.steps is None) == (args.nfe is None):
             raise SystemExit("gf evaluate --task image: give exactly one of --steps and --nfe")
         solvers = [s.strip() for s in args.solver.split(",") if s.strip()]
+        # under torchrun every rank samples its share of the batches; rank 0 scores and writes (gf.distributed)
+        self.ctx = ctx = current()
         extractors = {}
-        if "fid" in metrics:
-            extractors["fid"] = InceptionFeatures(args.inception)
-        if "fd" in metrics:
-            extractors["fd"] = ClassifierFeatures(args.classifier)
+        if ctx.is_main:
+            if "fid" in metrics:
+                extractors["fid"] = InceptionFeatures(args.inception)
+            if "fd" in metrics:
+                extractors["fd"] = ClassifierFeatures(args.classifier)
         self.done = {}
         previous = Path(str(args.out) + ".json")
-        if args.resume and previous.is_file():
+        if ctx.is_main and args.resume and previous.is_file():
             self.done = {self._key(r): r for r in json.loads(previous.read_text())}
+        self.done = broadcast_from_rank0(self.done, ctx)  # every rank skips the same cells
         self.rows: list[dict] = []
         items = []
         for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
@@ -153,9 +147,8 @@ class ImageTask(Task):
         self._cell, self._cells = 0, len(args.steps or args.nfe or []) * sum(len(s) for _, s in items)
         for ckpt, ckpt_solvers in items:
             self._evaluate_checkpoint(ckpt, ckpt_solvers, metrics, extractors, args)
-        rows = self._all_rows()
-        rank, _ = _distributed()
-        if rank == 0 and rows:
+        rows = self._all_rows() if ctx.is_main else []
+        if ctx.is_main and rows:
             write_table(rows, args.out)
             plot_sweep(rows, args.out, metric="fid" if "fid" in metrics else ("fd" if "fd" in metrics else "agreement"))
             cols = ["method", "solver", "steps", "nfe", "guidance"] + [m for m in METRICS if m in metrics]
@@ -168,7 +161,7 @@ class ImageTask(Task):
 
     def _checkpoint_table(self, args) -> None:
         """Write the table after every cell, so an interrupted sweep can ``--resume``."""
-        if _distributed()[0] == 0:
+        if self.ctx.is_main:
             write_table(self._all_rows(), args.out)
 
     @staticmethod
@@ -183,7 +176,7 @@ class ImageTask(Task):
         return None
 
     def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> None:
-        module = load_module(ckpt, device=args.device)
+        module = load_module(ckpt, device=self.ctx.resolve_device(args.device))
         method = method_name(module)
         dm = load_datamodule(ckpt)
         dm.setup()
@@ -195,7 +188,8 @@ class ImageTask(Task):
         rows = self.rows
         for solver in solvers:
             if solver in DIFFUSION_SAMPLERS and not isinstance(module, DiffusionModule):
-                print(f"skipping solver {solver!r} for {ckpt} ({method}: ddpm/ddim apply to diffusion checkpoints)")
+                if self.ctx.is_main:
+                    print(f"skipping solver {solver!r} for {ckpt} ({method}: ddpm/ddim apply to diffusion checkpoints)")
                 self._cell += len(budgets_of(solver, args))
                 continue
             budgets = budgets_of(solver, args)
@@ -206,7 +200,9 @@ class ImageTask(Task):
                     rows += cached
                     continue
                 res = generate(module, args.guidance, labels, steps, solver, args.seed, args.batch_size,
-                               label=f"cell {self._cell}/{self._cells} {method} {solver} {steps} steps")
+                               label=f"cell {self._cell}/{self._cells} {method} {solver} {steps} steps", ctx=self.ctx)
+                if res is None:  # not rank 0: its batches went to rank 0
+                    continue
                 for i, w in enumerate(res.guidance):
                     row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
                            "num_samples": int(labels.numel()), "seed": args.seed, "checkpoint": str(ckpt),

@@ -112,8 +112,14 @@ def reference_stats(extractor: nn.Module, images: Tensor, dataset: str, cache_di
 
 def frechet_distance(extractor: nn.Module, ref: tuple[np.ndarray, np.ndarray, int], fake: Tensor,
                      batch_size: int = 100) -> float:
-    """Frechet distance between reference statistics and the features of ``fake`` (torchmetrics' FID)."""
-    metric = FrechetInceptionDistance(feature=extractor, reset_real_features=False, normalize=False)
+    """Frechet distance between reference statistics and the features of ``fake`` (torchmetrics' FID).
+
+    Computed from ``fake`` alone, also inside a process group: torchmetrics would otherwise gather every rank's
+    features at ``compute()`` (a collective that hangs when only rank 0 scores the gathered samples, and that
+    counts samples twice when every rank scores the same ones).
+    """
+    metric = FrechetInceptionDistance(feature=extractor, reset_real_features=False, normalize=False,
+                                      sync_on_compute=False)
     mu, sigma, n = ref
     mu_t, sigma_t = torch.as_tensor(mu, dtype=torch.float64), torch.as_tensor(sigma, dtype=torch.float64)
     # torchmetrics keeps sums: feature sum n mu and the uncentred second moment (n - 1) Sigma + n mu mu^T

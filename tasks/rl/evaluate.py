@@ -14,6 +14,11 @@ The environments are gymnasium's v5 MuJoCo tasks, which differ slightly from the
 measured on, so the normalized numbers compare with the paper's only roughly. The target return stays fixed
 through the episode (Decision Diffuser's rule). Results go to ``{out}.csv`` and ``{out}.json`` after every cell;
 ``--resume`` skips the cells already there.
+
+``--envs K`` runs the episodes in chunks of ``K`` parallel environments (default: one chunk of all). Under
+``torchrun`` the chunks are split across the ranks and gathered on rank 0, which summarizes and writes: a chunk's
+returns depend on its episodes' seeds and its own plan seed only, so the rows equal one process's with the same
+``--envs`` (the timing columns aside).
 """
 
 from __future__ import annotations
@@ -22,12 +27,14 @@ import argparse
 import itertools
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
+from gf.distributed import DistContext, broadcast_from_rank0, current, gather_ordered, split_indices
 from gf.parsing import float_list, guidance_list, int_list, str_list
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint
@@ -37,7 +44,7 @@ from gf.tasks import Task
 from tasks.rl.planner import PlanSettings, Planner
 from tasks.rl.rollout import rollout
 
-__all__ = ["RLTask", "evaluate_settings", "reference_scores", "summarize"]
+__all__ = ["RLTask", "evaluate_settings", "episode_chunks", "chunk_seed", "reference_scores", "summarize"]
 
 V5_NOTE = "gymnasium v5 env; D4RL's reference scores were measured on v2"
 FLOW_GUIDANCE = [1.0, 1.5, 2.0, 2.5]  # the paper's sweeps (sec:rl_experiments)
@@ -78,19 +85,61 @@ def summarize(returns: np.ndarray, refs: tuple[float, float] | None) -> dict:
     return out
 
 
-def evaluate_settings(module, settings: PlanSettings, env_id: str, episodes: int, seed: int,
-                      max_episode_steps: int | None = None, progress: bool | str = True) -> dict:
-    """One cell: run the episodes with ``settings`` and return the raw measurements."""
-    def factory(n, low, high):
-        return Planner(module, settings, n, low, high, seed=seed)
+def episode_chunks(episodes: int, envs: int | None) -> list[tuple[int, int]]:
+    """``(first episode, count)`` of each chunk of ``envs`` episodes run together in one vector env (the last may
+    be shorter); one chunk of all episodes when ``envs`` is ``None``. Independent of the number of ranks."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if envs is not None and envs < 1:
+        raise ValueError(f"--envs must be >= 1, got {envs}")
+    width = episodes if envs is None else min(int(envs), episodes)
+    return [(start, min(width, episodes - start)) for start in range(0, episodes, width)]
 
-    res, planner = rollout(factory, env_id, episodes, seed=seed, max_episode_steps=max_episode_steps,
-                           progress=progress)
-    nfe = planner.stats.nfe
+
+def chunk_seed(seed: int, chunk: int) -> int:
+    """The seed of chunk ``chunk``'s planner noise; chunk 0 keeps ``seed`` (the single chunk of earlier versions)."""
+    return int(seed) + 1_000_003 * int(chunk)
+
+
+def evaluate_settings(module, settings: PlanSettings, env_id: str, episodes: int, seed: int,
+                      max_episode_steps: int | None = None, progress: bool | str = True, envs: int | None = None,
+                      dist: DistContext | None = None) -> dict | None:
+    """One cell: run the episodes with ``settings`` and return the raw measurements.
+
+    The episodes run in chunks of ``envs`` parallel environments (all at once by default, :func:`episode_chunks`):
+    episode ``i`` is seeded ``seed + i`` and chunk ``c``'s plans draw their noise from :func:`chunk_seed`, so a
+    chunk's returns depend only on the chunk. With ``dist`` (:mod:`gf.distributed`) the chunks are split across the
+    ranks, round-robin, and gathered on rank 0, which gets the measurements of one process; the other ranks get
+    ``None``. Without ``dist`` (the default, also inside training) this process runs every chunk.
+    """
+    ctx = dist if dist is not None else DistContext()
+    chunks = episode_chunks(episodes, envs)
+    local = []
+    for c in split_indices(len(chunks), ctx):
+        start, count = chunks[c]
+
+        def factory(n, low, high, c=c):
+            return Planner(module, settings, n, low, high, seed=chunk_seed(seed, c))
+
+        res, planner = rollout(factory, env_id, count, seed=seed + start, max_episode_steps=max_episode_steps,
+                               progress=progress if ctx.is_main else False)
+        local.append({"returns": res.returns, "lengths": res.lengths, "seconds": res.seconds,
+                      "plans": planner.stats.plans, "nfe": list(planner.stats.nfe),
+                      "plan_seconds": planner.stats.seconds})
+    parts = gather_ordered(local, len(chunks), ctx)
+    if parts is None:
+        return None
+    returns = np.concatenate([p["returns"] for p in parts])
+    lengths = np.concatenate([p["lengths"] for p in parts])
+    seconds = float(sum(p["seconds"] for p in parts))  # rollout time summed over chunks (one process's worth)
+    plans = int(sum(p["plans"] for p in parts))
+    nfe = [v for p in parts for v in p["nfe"]]
+    plan_seconds = float(sum(p["plan_seconds"] for p in parts))
     return {
-        "returns": res.returns, "lengths": res.lengths, "plans": planner.stats.plans,
-        "nfe_per_plan": float(np.mean(nfe)) if nfe else float("nan"), "ms_per_plan": planner.stats.ms_per_plan,
-        "env_steps_per_s": res.env_steps_per_s, "seconds": res.seconds,
+        "returns": returns, "lengths": lengths, "plans": plans,
+        "nfe_per_plan": float(np.mean(nfe)) if nfe else float("nan"),
+        "ms_per_plan": 1000.0 * plan_seconds / plans if plans else float("nan"),
+        "env_steps_per_s": float(lengths.sum() / seconds) if seconds > 0 else float("nan"), "seconds": seconds,
     }
 
 
@@ -121,7 +170,7 @@ def _cells(args, is_diffusion: bool, module_scheduler=None):
 def _key(row: dict) -> tuple:
     return tuple(str(row.get(k)) for k in ("checkpoint", "env", "episodes", "seed", "rtg", "guidance", "solver",
                                              "steps", "noise_std", "temperature", "replan_every", "warm_start",
-                                             "max_episode_steps", "ref_scores", "clip_x1"))  # prediction: by ckpt
+                                             "max_episode_steps", "ref_scores", "clip_x1", "envs"))  # prediction: by ckpt
 
 
 class RLTask(Task):
@@ -134,7 +183,12 @@ class RLTask(Task):
                             "directory (newest last*.ckpt under it or its checkpoints/)")
         parser.add_argument("--env", default=None, help="gymnasium env id (default: the dataset's, e.g. Hopper-v5)")
         parser.add_argument("--episodes", type=int, default=20, help="episodes per setting, run in parallel")
-        parser.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i; plans seed seed")
+        parser.add_argument("--envs", type=int, default=None,
+                            help="run the episodes in chunks of this many parallel envs (default: all at once); under "
+                                 "torchrun the chunks are split across the ranks, and the returns depend on --envs, "
+                                 "never on the number of ranks")
+        parser.add_argument("--seed", type=int, default=0,
+                            help="episode i is seeded seed + i; chunk c's plans seed + 1000003 c (see --envs)")
         parser.add_argument("--guidance", type=guidance_list, default=None,
                             help="guidance weights w (1: unguided) or schedules (gf.schedules); default the paper's "
                                  "sweeps: 1,1.5,2,2.5 for flows, 1.8,2,2.2,2.4 for diffusion")
@@ -163,8 +217,16 @@ class RLTask(Task):
         parser.add_argument("--no-progress", action="store_true")
 
     def run(self, args: argparse.Namespace) -> list[dict]:
+        # under torchrun the chunks of episodes are split across the ranks; rank 0 summarizes and writes
+        ctx = current()
+        chunks = episode_chunks(args.episodes, args.envs)
+        envs = args.envs if len(chunks) > 1 else None  # --envs >= --episodes is the default: one chunk
+        if ctx.distributed and ctx.is_main and len(chunks) < ctx.world_size:
+            print(f"gf evaluate --task rl: {len(chunks)} chunk(s) of episodes for {ctx.world_size} ranks; pass "
+                  f"--envs K < --episodes so that every rank gets a chunk (--envs changes the results, the number "
+                  "of ranks does not)", file=sys.stderr)
         ckpt = resolve_checkpoint(args.ckpt)
-        module = load_module(ckpt, device=args.device)
+        module = load_module(ckpt, device=ctx.resolve_device(args.device))
         meta = getattr(module, "rl_meta", None)
         if not meta:
             raise SystemExit(f"gf evaluate --task rl: {ckpt} holds no RL metadata (checkpoint['gf_rl']); train it "
@@ -185,9 +247,9 @@ class RLTask(Task):
         out = Path(args.out)
         rows: list[dict] = []
         json_path = out.with_name(out.name + ".json")
-        if args.resume and json_path.exists():
+        if ctx.is_main and args.resume and json_path.exists():
             rows = json.loads(json_path.read_text())
-        done = {_key(r) for r in rows}
+        done = broadcast_from_rank0({_key(r) for r in rows}, ctx)  # every rank skips the same cells
         for s in _cells(args, is_diff, module.scheduler):
             row = {
                 "checkpoint": str(ckpt), "method": "diffusion" if is_diff else "flow", "env": env_id,
@@ -196,12 +258,15 @@ class RLTask(Task):
                 "replan_every": s.replan_every, "warm_start": s.warm_start,
                 "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores,
                 "clip_x1": getattr(module, "clip_x1", None), "prediction": getattr(module, "prediction", "velocity"),
+                "envs": envs,
             }
             if _key(row) in done:
                 continue
             label = f"rtg {s.rtg} w {row['guidance']} {s.solver} {s.steps}"
             m = evaluate_settings(module, s, env_id, args.episodes, args.seed, args.max_episode_steps,
-                                  progress=False if args.no_progress else label)
+                                  progress=False if args.no_progress else label, envs=envs, dist=ctx)
+            if m is None:  # not rank 0: its chunks went to rank 0
+                continue
             row.update(summarize(m["returns"], refs))
             row.update({
                 "nfe_per_plan": m["nfe_per_plan"], "ms_per_plan": m["ms_per_plan"], "plans": m["plans"],

@@ -85,16 +85,18 @@ class PlannerParts:
         pred = self.idm(s[valid], s_next[valid])
         return torch.mean((pred - act[valid]) ** 2)
 
-    def training_step(self, batch: Any, batch_idx: int) -> Tensor:
+    def training_step(self, batch: Any, batch_idx: int) -> Tensor | None:
         b = self._read(batch)
         x1 = b["x"]
         self._record_shape(x1)
         plan = self.loss(x1, b["cond"], known=first_state_known(x1))
         idm = self.idm_loss(b)
-        n = x1.shape[0]
-        self.log("train/loss", plan, prog_bar=True, batch_size=n)
-        self.log("train/idm_loss", idm, prog_bar=True, batch_size=n)
-        return plan + idm
+        total = self.guard_loss(plan + idm, batch, batch_idx)  # non-finite: error or skip (GuidedFlowModule)
+        if not self.skipping_step:
+            n = x1.shape[0]
+            self.log("train/loss", plan, prog_bar=True, batch_size=n)
+            self.log("train/idm_loss", idm, prog_bar=True, batch_size=n)
+        return total
 
     def _eval_losses(self, batch: Any, batch_idx: int) -> tuple[Tensor, Tensor, int]:
         b = self._read(batch)
@@ -207,10 +209,11 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         idm_dropout: float = 0.1,
         idm_lr: float = 1e-4,
         idm_pairs_per_window: int | None = None,
+        nonfinite: str = "error",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver)
+                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
 
 
@@ -243,9 +246,11 @@ class DiffusionPlanner(PlannerParts, DiffusionModule):
         idm_dropout: float = 0.1,
         idm_lr: float = 1e-4,
         idm_pairs_per_window: int | None = None,
+        nonfinite: str = "error",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
                          sample_steps=sample_steps, sample_solver=sample_solver, temperature=temperature,
-                         clip_x1=clip_x1, ode_t_max=ode_t_max, prediction=prediction, ddim_eps=ddim_eps)
+                         clip_x1=clip_x1, ode_t_max=ode_t_max, prediction=prediction, ddim_eps=ddim_eps,
+                         nonfinite=nonfinite)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)

@@ -17,6 +17,8 @@ from pathlib import Path
 import torch
 
 from datamodules.toy2d import GaussianMixture2D
+from gf.checkpoint import read_checkpoint
+from gf.distributed import current
 from gf.parsing import guidance_list, int_list
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
@@ -25,7 +27,7 @@ from gf.tasks import Task
 
 def mixture_from_checkpoint(ckpt: str | Path) -> GaussianMixture2D:
     """Rebuild the data mixture from the datamodule hyper-parameters stored in the checkpoint."""
-    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    state = read_checkpoint(ckpt, map_location="cpu", mmap=True)
     hp = state.get("datamodule_hyper_parameters")
     if not hp:
         raise KeyError(f"{ckpt}: no 'datamodule_hyper_parameters'; pass --radius/--std/--num-components explicitly")
@@ -68,18 +70,22 @@ class Toy2DTask(Task):
             mixture = GaussianMixture2D(args.num_components, args.radius or 1.0, args.std or 0.35)
         else:
             mixture = mixture_from_checkpoint(args.ckpt)
-        module = load_module(args.ckpt, device=args.device)
+        ctx = current()  # under torchrun the sampling batches are split across the ranks; rank 0 scores and writes
+        module = load_module(args.ckpt, device=ctx.resolve_device(args.device))
         y = torch.arange(mixture.num_components).repeat_interleave(args.num_samples)
         rows = []
         for steps in args.steps:
             res = sample_sweep(module, args.guidance, y, steps=steps, solver=args.solver, seed=args.seed,
-                               progress=f"{steps} steps")
+                               progress=f"{steps} steps", dist=ctx)
+            if res is None:
+                continue
             for i, w in enumerate(res.guidance):
                 rows.append({
                     "guidance": w, "steps": steps, "solver": res.meta["solver"], "nfe": res.nfe[i],
                     "num_samples": int(y.numel()), "seed": args.seed, "checkpoint": str(args.ckpt),
                     **score(mixture, res.samples[i], y),
                 })
-        write_table(rows, args.out)
-        print(format_table(rows, ["guidance", "steps", "nfe", "class_agreement", "cond_log_lik", "mean_dist"]))
+        if ctx.is_main:
+            write_table(rows, args.out)
+            print(format_table(rows, ["guidance", "steps", "nfe", "class_agreement", "cond_log_lik", "mean_dist"]))
         return rows

@@ -16,6 +16,10 @@ generated continuation to its own prompt versus another held-out speaker's promp
 with the ground truth's as reference. Results: ``{out}.csv``/``{out}.json`` (after every weight), every utterance as
 ``{out}_audio/w{w}/{i:04d}.wav`` with ``.txt`` (text, reference, transcript), ``{out}_mels.png`` and, for
 continuation, ``{out}_similarity.png``.
+
+Under ``torchrun`` the utterance batches (``--batch-size``; synthesis, vocoder, ASR) are split across the ranks and
+gathered on rank 0, which computes the WER and writes every file; batch ``b``'s noise is seeded by ``--seed`` and its
+first utterance's index, so the results equal one process's with the same ``--batch-size`` (timings aside).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from gf.distributed import current, gather_ordered, split_indices
 from gf.parsing import float_list
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint
@@ -206,9 +211,11 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
     ws = [r["w"] for r in rows]
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot(ws, [r["sim_prompt"] for r in rows], "o-", label="generated vs its prompt")
-    ax.plot(ws, [r["sim_other"] for r in rows], "s--", label="generated vs another speaker's prompt")
+    if all(r["sim_other"] is not None for r in rows):  # None: every scored utterance has the same voice
+        ax.plot(ws, [r["sim_other"] for r in rows], "s--", label="generated vs another speaker's prompt")
     if rows and rows[0].get("sim_gt_prompt") is not None:
         ax.axhline(rows[0]["sim_gt_prompt"], color="k", lw=0.8, label="ground truth vs its prompt")
+    if rows and rows[0].get("sim_gt_other") is not None:
         ax.axhline(rows[0]["sim_gt_other"], color="gray", lw=0.8, ls=":", label="ground truth vs another speaker")
     ax.set_xlabel("guidance weight w (1 = unguided)")
     ax.set_ylabel("cosine similarity of mel statistics")
@@ -260,7 +267,7 @@ class TTSTask(Task):
             raise ValueError(f"--mode must be among {MODES}, got {args.mode!r}")
         steps = steps_for(args.nfe, args.solver)
         ckpt = resolve_checkpoint(args.ckpt)
-        module = load_tts_module(ckpt, args.device)
+        module = load_tts_module(ckpt, current().resolve_device(args.device))
         meta = module._meta()
         manifest = args.manifest or meta.get("manifest")
         if not manifest:
@@ -291,59 +298,68 @@ class TTSTask(Task):
         return all_rows
 
     def _evaluate_mode(self, module, ckpt, utts, texts, mode, args, steps, vocoder, judge, out: Path) -> list[dict]:
+        """One mode's rows. Under ``torchrun`` the ground-truth utterances and, for every ``w``, the synthesis
+        batches (synthesis, vocoder, ASR, similarity) are split across the ranks, round-robin, and gathered on
+        rank 0, which computes WER and the means and writes every file; each batch's noise is seeded by its
+        position, so the results equal one process's (the timings aside)."""
         from datamodules.audio import load_audio
         from tasks.tts.asr import word_error_rate
         from tasks.tts.similarity import speaker_similarity
 
+        ctx = current()
         fe = module.frontend
         sr, hop = fe.sample_rate, fe.hop_length
         items, skipped = build_items(module, utts, mode, args.prompt_seconds, texts)
         if not items:
             raise ValueError(f"no utterance can be evaluated in mode {mode!r}: " + "; ".join(skipped[:3]))
-        for s in skipped:
-            print(f"gf evaluate --task tts: left out {s}")
+        if ctx.is_main:
+            for s in skipped:
+                print(f"gf evaluate --task tts: left out {s}")
         refs = [it.reference for it in items]
-
-        # the floor: ground truth -> the same vocoder -> the same ASR (and the raw audio with no vocoder)
-        floor = floor_raw = None
-        gt_mels: dict[int, torch.Tensor] = {}
-        if all(it.gt_audio for it in items):
-            hyp_v, hyp_r = [], []
-            for it in items:
-                wav = load_audio(it.gt_audio, sr)
-                mel = fe.mel(wav)
-                gt_mels[it.index] = mel
-                voc = vocoder(mel)
-                hyp_v.append(judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr))
-                hyp_r.append(judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr))
-            floor, floor_raw = word_error_rate(refs, hyp_v), word_error_rate(refs, hyp_r)
+        show = {it.index for it in items[: min(2, len(items))]}  # the utterances in the mel figure
         # another speaker's prompt for every continuation item (the similarity baseline)
         others = {}
         if mode == "continuation":
             for it in items:
                 cand = [o for o in items if o.voice != it.voice]
                 others[it.index] = cand[it.index % len(cand)] if cand else None
-        sim_gt_p = sim_gt_o = None
-        if mode == "continuation" and gt_mels:
-            own, oth = [], []
-            for it in items:
-                g = module.normalize(gt_mels[it.index][it.gt_start_frame:])
-                own.append(speaker_similarity(g, it.prompt.mel))
-                if others[it.index] is not None:
-                    oth.append(speaker_similarity(g, others[it.index].prompt.mel))
-            sim_gt_p, sim_gt_o = float(np.mean(own)), (float(np.mean(oth)) if oth else None)
+
+        # the floor: ground truth -> the same vocoder -> the same ASR (and the raw audio with no vocoder)
+        floor = floor_raw = sim_gt_p = sim_gt_o = None
+        panels: list[tuple[str, np.ndarray]] = []
+        if all(it.gt_audio for it in items):
+            local = []
+            for k in split_indices(len(items), ctx):
+                it = items[k]
+                wav = load_audio(it.gt_audio, sr)
+                mel = fe.mel(wav)
+                voc = vocoder(mel)
+                rec = {"hyp_v": judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr),
+                       "hyp_r": judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr),
+                       "mel": mel if it.index in show else None, "own": None, "other": None}
+                if mode == "continuation":
+                    g = module.normalize(mel[it.gt_start_frame:])
+                    rec["own"] = speaker_similarity(g, it.prompt.mel)
+                    if others[it.index] is not None:
+                        rec["other"] = speaker_similarity(g, others[it.index].prompt.mel)
+                local.append(rec)
+            gt = gather_ordered(local, len(items), ctx)
+            if gt is not None:
+                floor = word_error_rate(refs, [r["hyp_v"] for r in gt])
+                floor_raw = word_error_rate(refs, [r["hyp_r"] for r in gt])
+                if mode == "continuation":
+                    oth = [r["other"] for r in gt if r["other"] is not None]
+                    sim_gt_p = float(np.mean([r["own"] for r in gt]))
+                    sim_gt_o = float(np.mean(oth)) if oth else None
+                panels += [(f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", r["mel"].numpy())
+                           for it, r in zip(items, gt) if r["mel"] is not None]
 
         rows: list[dict] = []
-        panels: list[tuple[str, np.ndarray]] = []
-        show = items[: min(2, len(items))]
-        for it in show:
-            if it.index in gt_mels:
-                panels.append((f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", gt_mels[it.index].numpy()))
+        starts = list(range(0, len(items), args.batch_size))
         for w in args.guidance:
-            synth_s = voc_s = audio_s = 0.0
-            nfe = 0
-            hyps, sims_p, sims_o = [], [], []
-            for start in range(0, len(items), args.batch_size):
+            local = []
+            for b in split_indices(len(starts), ctx):
+                start = starts[b]
                 batch = items[start:start + args.batch_size]
                 g = torch.Generator().manual_seed(args.seed * 1_000_003 + start)
                 t0 = time.perf_counter()
@@ -352,29 +368,42 @@ class TTSTask(Task):
                                         generator=g, duration_scale=args.duration_scale)
                 if torch.cuda.is_available() and next(module.parameters()).is_cuda:
                     torch.cuda.synchronize()
-                synth_s += time.perf_counter() - t0
-                nfe = res.nfe
+                part = {"nfe": res.nfe, "synth_s": time.perf_counter() - t0, "voc_s": 0.0, "audio_s": 0.0, "utts": []}
                 for it, mel, tp in zip(batch, res.mels, res.prompt_frames):
                     mel = mel.float().cpu()
                     t1 = time.perf_counter()
                     wav = vocoder(module.denormalize(mel))
-                    voc_s += time.perf_counter() - t1
-                    gen_wav = wav[tp * hop:]
-                    audio_s += (mel.shape[0] - tp) * hop / sr
-                    hyp = judge.transcribe(gen_wav.numpy(), sr)
-                    hyps.append(hyp)
-                    _save_wav(out.parent / f"{out.name}_audio" / f"w{w:g}" / f"{it.index:04d}.wav", wav, sr,
-                              {"text": it.reference, "transcript": hyp, "speaker": it.speaker, "mode": mode,
-                               "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": w, "nfe": nfe,
-                               "note": "the wav holds the prompt and the continuation; ASR scored the audio "
-                                       "after scored_from_seconds against 'text'"})
+                    part["voc_s"] += time.perf_counter() - t1
+                    part["audio_s"] += (mel.shape[0] - tp) * hop / sr
+                    u = {"wav": wav, "tp": tp, "hyp": judge.transcribe(wav[tp * hop:].numpy(), sr),
+                         "sim_p": None, "sim_o": None, "mel": module.denormalize(mel) if it.index in show else None}
                     if mode == "continuation":
                         gen = mel[tp:]
-                        sims_p.append(speaker_similarity(gen, it.prompt.mel))
+                        u["sim_p"] = speaker_similarity(gen, it.prompt.mel)
                         if others[it.index] is not None:
-                            sims_o.append(speaker_similarity(gen, others[it.index].prompt.mel))
-                    if it in show:
-                        panels.append((f"w={w:g} {it.index}: {hyp[:70]}", module.denormalize(mel).numpy()))
+                            u["sim_o"] = speaker_similarity(gen, others[it.index].prompt.mel)
+                    part["utts"].append(u)
+                local.append(part)
+            parts = gather_ordered(local, len(starts), ctx)
+            if parts is None:  # not rank 0: its batches went to rank 0
+                continue
+            nfe = parts[-1]["nfe"]
+            synth_s = sum(p["synth_s"] for p in parts)
+            voc_s = sum(p["voc_s"] for p in parts)
+            audio_s = sum(p["audio_s"] for p in parts)
+            done = [u for p in parts for u in p["utts"]]
+            hyps = [u["hyp"] for u in done]
+            sims_p = [u["sim_p"] for u in done if u["sim_p"] is not None]
+            sims_o = [u["sim_o"] for u in done if u["sim_o"] is not None]
+            for it, u in zip(items, done):
+                tp = u["tp"]
+                _save_wav(out.parent / f"{out.name}_audio" / f"w{w:g}" / f"{it.index:04d}.wav", u["wav"], sr,
+                          {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
+                           "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": w, "nfe": nfe,
+                           "note": "the wav holds the prompt and the continuation; ASR scored the audio "
+                                   "after scored_from_seconds against 'text'"})
+                if u["mel"] is not None:
+                    panels.append((f"w={w:g} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
             row = {
                 "mode": mode, "w": w, "wer": word_error_rate(refs, hyps), "floor": floor, "floor_raw": floor_raw,
                 "n": len(items), "words": sum(len(r.split()) for r in refs), "nfe": nfe, "solver": args.solver,
@@ -390,6 +419,8 @@ class TTSTask(Task):
             write_table(rows, out)
             print(format_table([row], ["mode", "w", "wer", "floor", "nfe", "rtf", "rtf_vocoder", "sim_prompt",
                                        "sim_other"]), flush=True)
+        if not ctx.is_main:
+            return rows
         _plot_mels(out.parent / f"{out.name}_mels.png", panels)
         if mode == "continuation" and rows and rows[0]["sim_prompt"] is not None:
             _plot_similarity(out.parent / f"{out.name}_similarity.png", rows)
@@ -419,9 +450,12 @@ class TTSTask(Task):
         from tasks.tts.module import Prompt
         from tasks.tts.vocoder import load_vocoder
 
+        ctx = current()
+        if not ctx.is_main:  # one utterance: nothing to split; under torchrun rank 0 makes it, the others write nothing
+            return {}
         steps = steps_for(args.nfe, args.solver)
         ckpt = resolve_checkpoint(args.ckpt)
-        module = load_tts_module(ckpt, args.device)
+        module = load_tts_module(ckpt, ctx.resolve_device(args.device))
         fe = module.frontend
         vocoder = load_vocoder(args.vocoder, fe)
         prompt = None

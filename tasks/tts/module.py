@@ -98,6 +98,7 @@ class TTSFlowModule(GuidedFlowModule):
         mask_fraction: the masked span covers ``U(mask_fraction)`` of the frames (Voicebox: 70-100%).
         duration_*: the duration model's size; ``duration_weight`` scales its loss in the joint objective.
         sample_steps, sample_solver: defaults for synthesis (midpoint with 16 steps = 32 NFE).
+        nonfinite: ``"error"`` or ``"skip"`` for a non-finite training loss (:class:`gf.module.GuidedFlowModule`).
     """
 
     def __init__(
@@ -118,10 +119,11 @@ class TTSFlowModule(GuidedFlowModule):
         sample_guidance: float | str = 1.0,
         sample_steps: int = 16,
         sample_solver: str = "midpoint",
+        nonfinite: str = "error",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver)
+                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite)
         lo, hi = (float(v) for v in mask_fraction)
         if not 0.0 < lo <= hi <= 1.0:
             raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")
@@ -208,13 +210,14 @@ class TTSFlowModule(GuidedFlowModule):
         dur = self.duration.loss(batch["phone_ids"], batch["durations"], batch["phone_mask"], generator=generator)
         return flow, dur
 
-    def training_step(self, batch: Any, batch_idx: int) -> Tensor:
+    def training_step(self, batch: Any, batch_idx: int) -> Tensor | None:
         self._record_shape(batch["x"])
         flow, dur = self.tts_losses(batch)
-        loss = flow + self.duration_weight * dur
-        b = batch["x"].shape[0]
-        self.log("train/loss", flow, prog_bar=True, batch_size=b)
-        self.log("train/duration_loss", dur, prog_bar=True, batch_size=b)
+        loss = self.guard_loss(flow + self.duration_weight * dur, batch, batch_idx)  # non-finite: error or skip
+        if not self.skipping_step:
+            b = batch["x"].shape[0]
+            self.log("train/loss", flow, prog_bar=True, batch_size=b)
+            self.log("train/duration_loss", dur, prog_bar=True, batch_size=b)
         return loss
 
     def _eval_losses(self, batch: Any, batch_idx: int) -> tuple[Tensor, Tensor, int]:
