@@ -158,3 +158,20 @@ def write_results(rows: list[dict], prefix: str | Path, meta: dict[str, Any], co
     write_table(rows, prefix)
     Path(str(prefix) + "_machine.json").write_text(json.dumps(meta, indent=2))
     return table
+
+
+def batch_size_of(batch) -> int:
+    """The number of samples in a training batch of any layout ``gf`` accepts (:func:`gf.module.unpack_batch`)."""
+    from gf.module import unpack_batch
+
+    return int(unpack_batch(batch)[0].shape[0])
+
+
+def parse_batches(spec: str | None, default: dict[str, list[int]]) -> dict[str, list[int]]:
+    """``default`` with the nets named in ``spec`` ("mnist:1,4;tts:1") given those batch sizes instead."""
+    batches = dict(default)
+    for part in (spec or "").split(";"):
+        if part.strip():
+            name, sizes = part.split(":")
+            batches[name.strip()] = [int(v) for v in sizes.split(",")]
+    return batches

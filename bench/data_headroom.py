@@ -41,7 +41,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import RESULTS, ROOT, machine, resolved_config, set_threads, write_results  # noqa: E402
+from common import RESULTS, ROOT, batch_size_of, machine, resolved_config, set_threads, write_results  # noqa: E402
 
 #: loader -> the config whose training consumes it (the key of train_overhead.json rows)
 CONSUMER = {"mnist": "configs/mnist_fmot.yaml", "npz": "configs/imagenet64_fmot.yaml",
@@ -159,12 +159,6 @@ def build(name: str, tmp: Path, a) -> tuple:
     raise KeyError(name)
 
 
-def batch_size_of(batch) -> int:
-    if isinstance(batch, dict):
-        return int(batch["x"].shape[0])
-    if isinstance(batch, (list, tuple)):
-        return int(batch[0].shape[0])
-    return int(batch.shape[0])
 
 
 def loader_rate(dm, n_batches: int) -> tuple[float, float]:

@@ -31,7 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import RESULTS, build_module, example, machine, set_threads, sync, write_results  # noqa: E402
+from common import RESULTS, build_module, parse_batches, example, machine, set_threads, sync, write_results  # noqa: E402
 from timing import interleaved  # noqa: E402
 
 from gf.guidance import CPU_BATCHED_MAX_FLOPS, _counted_call, choose_batched, guided_velocity  # noqa: E402
@@ -72,11 +72,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--out", default=str(RESULTS / "guidance_forward"))
     a = p.parse_args(argv)
     set_threads(a.threads)
-    batches = dict(BATCHES)
-    if a.batches:
-        for part in a.batches.split(";"):
-            k, v = part.split(":")
-            batches[k] = [int(s) for s in v.split(",")]
+    batches = parse_batches(a.batches, BATCHES)
     dev = torch.device(a.device)
     clock = "wall" if dev.type == "cuda" else "cpu"
     sy = lambda: sync(dev)  # noqa: E731

@@ -54,7 +54,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import DEFAULT_BATCHES, RESULTS, build_module, example, machine, set_threads, stacked_inputs, sync, write_results  # noqa: E402
+from common import DEFAULT_BATCHES, RESULTS, build_module, parse_batches, example, machine, set_threads, stacked_inputs, sync, write_results  # noqa: E402
 from timing import interleaved, interleaved_clocks  # noqa: E402
 
 from gf.results import write_table  # noqa: E402
@@ -279,11 +279,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--out", default=str(RESULTS / "sampler_overhead"))
     a = p.parse_args(argv)
     set_threads(a.threads)
-    batches = dict(DEFAULT_BATCHES)
-    if a.batches:
-        for part in a.batches.split(";"):
-            k, v = part.split(":")
-            batches[k] = [int(s) for s in v.split(",")]
+    batches = parse_batches(a.batches, DEFAULT_BATCHES)
     nfes = [int(s) for s in a.nfe.split(",")]
     rows = []
     for name in a.nets.split(","):

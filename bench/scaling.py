@@ -58,13 +58,6 @@ def train_batch(name, module, b, device):
     return x, kw["cond"]
 
 
-def batch_size_of(batch) -> int:
-    """The number of samples in a batch of any of the task layouts."""
-    if isinstance(batch, dict):
-        return int(batch["x"].shape[0])
-    if isinstance(batch, (list, tuple)):
-        return int(batch[0].shape[0])
-    return int(batch.shape[0])
 
 
 def curve(points: list, make, budget: float, repeats: int, device, clock: str) -> dict:

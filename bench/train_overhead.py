@@ -385,7 +385,7 @@ def main(argv=None) -> list[dict]:
                 res["fit_min"].append(steps_per_s(st, a.warmup))
                 print(name, r, {k: [round(v[0], 3) for v in vs] for k, vs in res.items()}, flush=True)
             med = {k: (median([v[0] for v in vs]), median([v[1] for v in vs])) for k, vs in res.items()}
-            from scaling import batch_size_of  # noqa: E402  (the batch actually run, overrides included)
+            from common import batch_size_of  # noqa: E402  (the batch actually run, overrides included)
 
             batch = batch_size_of(batches[0])
             row = {"config": str(config.relative_to(ROOT)), "batch": batch, "steps": a.steps, "warmup": a.warmup,

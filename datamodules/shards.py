@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from webdataset.filters import shuffle as wds_shuffle
 
 __all__ = ["ShardError", "ShardStream", "ShardLoader", "shard_urls", "count_shard_samples", "read_shard",
            "check_tar_end", "batches_per_rank",
@@ -203,20 +204,6 @@ def _rng(*parts: Any) -> random.Random:
     return random.Random("/".join(map(str, parts)))
 
 
-def _shuffle_buffer(items: Iterable[Any], size: int, rng: random.Random) -> Iterator[Any]:
-    """``items`` through a ``size``-item shuffle buffer that is drained (shuffled) when ``items`` ends."""
-    buf: list[Any] = []
-    for item in items:
-        if len(buf) < size:
-            buf.append(item)
-            continue
-        i = rng.randrange(size)
-        yield buf[i]
-        buf[i] = item
-    rng.shuffle(buf)
-    yield from buf
-
-
 # ==================================================================== the stream
 class ShardStream(IterableDataset):
     """The samples of ``urls`` that rank ``rank`` of ``world_size`` reads (module docstring), through ``stage``.
@@ -274,8 +261,9 @@ class ShardStream(IterableDataset):
             _rng(self.seed, "pass", self.epoch, self.rank, worker, p).shuffle(shards)
         samples = (s for url in shards for s in read_shard(url))
         if self.train and self.shuffle_buffer > 1:
-            samples = _shuffle_buffer(samples, self.shuffle_buffer,
-                                      _rng(self.seed, "samples", self.epoch, self.rank, worker, p))
+            # webdataset's shuffle buffer, with a generator that is a function of (seed, epoch, rank, worker, pass)
+            samples = wds_shuffle(self.shuffle_buffer, initial=self.shuffle_buffer,
+                                  rng=_rng(self.seed, "samples", self.epoch, self.rank, worker, p))(samples)
         return self.stage(samples)
 
     def __iter__(self) -> Iterator[Any]:

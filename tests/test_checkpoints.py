@@ -124,7 +124,10 @@ def test_lightning_torch_checkpoint_io_is_not_atomic_across_filesystems(tmp_path
     another filesystem, which a kill truncates (AtomicCheckpointIO keeps its temp file next to the target)."""
     other = Path("/dev/shm")
     if not other.is_dir() or os.stat(other).st_dev == os.stat(tmp_path).st_dev:
-        pytest.skip("needs a TMPDIR on another filesystem than the checkpoint (/dev/shm)")
+        # where /dev/shm is missing or shares the checkpoint's filesystem, Lightning's move is an atomic rename and
+        # there is no truncation to show (test_the_same_kill_truncates_a_checkpoint_written_in_place still shows a kill cutting a write there)
+        pytest.skip("cannot run here: needs /dev/shm on another filesystem than tmp_path, so that Lightning's "
+                    "temp-file move becomes a copy that a kill can cut short")
     tmpdir = other / f"gf-test-{os.getpid()}"
     tmpdir.mkdir(exist_ok=True)
     try:
