@@ -67,7 +67,9 @@ step imagenet64_throughput 80 "$PY" $B/imagenet64_throughput.py --device cuda --
   --out $RES/gpu-imagenet64_throughput
 step train_overhead 100 "$PY" $B/train_overhead.py --device cuda --threads "$THREADS" --configs mnist,rl_cpu,tts \
   --steps 30 --warmup 10 --repeats 2 --out $RES/gpu-train_overhead
-step scaling 60 "$PY" $B/scaling.py --device cuda --threads "$THREADS" --nets rl_cpu,mnist,tts,imagenet64 \
+step fast_paths 60 "$PY" $B/fast_paths.py --device cuda --threads "$THREADS" --nets mnist,rl_cpu --repeats 5 \
+  --compile --compile-mode reduce-overhead --out $RES/gpu-fast_paths
+step scaling 45 "$PY" $B/scaling.py --device cuda --threads "$THREADS" --nets rl_cpu,mnist,tts,imagenet64 \
   --batches 1,4,16,64,256,1024 --nfe 1,2,5,10,20,50,100,200 --train-batches 1,4,16,64,256 --repeats 3 \
   --cell-budget-s 8 --out $RES/gpu-scaling
 IMG_S=$("$PY" -c "import json; r=json.load(open('$RES/gpu-imagenet64_throughput.json'))[0]; print(r.get('img_s') or '')" 2>/dev/null || true)

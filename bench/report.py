@@ -11,8 +11,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 TABLES = {
     "sampler_overhead": ["net", "batch", "nfe", "fwd_2b_ms", "overhead_ms_per_nfe", "overhead_ms_per_nfe_legacy",
                          "net_nograd_vs_inference", "ratio",
-                         "ratio_legacy", "ratio_im", "ratio_field", "direct_ratio", "ops_per_nfe_sample",
+                         "ratio_nograd", "ratio_legacy", "ratio_field", "direct_ratio", "ops_per_nfe_sample",
                          "ops_per_nfe_sample_legacy", "ops_per_nfe_sample_field", "sync_free"],
+    "fast_paths": ["net", "phase", "batch", "variant", "ms", "speedup", "compile_s", "rel_err"],
     "guidance_forward": ["net", "batch", "gflop_b", "batched_ms", "two_pass_ms", "speedup_batched", "auto",
                          "auto_vs_best", "max_abs_diff"],
     "train_overhead": ["config", "batch", "bare_steps_s", "fit_steps_s", "fit_min_steps_s", "ratio", "ratio_min",

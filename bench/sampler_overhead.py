@@ -9,10 +9,9 @@ Voicebox transformer, 256 frames, a padded batch; ``imagenet64``: the paper's AD
 
 * ``ref``: NFE forwards of the bare net on the stacked 2B batch (inputs built once) under ``torch.inference_mode``:
   the cost no sampler can go below;
-* ``sample``: ``module.sample(cond, guidance=w, steps=NFE, solver="euler")`` as shipped (``@torch.no_grad``), the
-  guided field forced onto one batched 2B forward, so that ``sample / ref`` is the sampler's overhead (target
-  <= 1.03);
-* ``sample_im``: the same call inside ``torch.inference_mode()`` (is inference mode a gain over no_grad?);
+* ``sample``: ``module.sample(cond, guidance=w, steps=NFE, solver="euler")`` as shipped (the solve runs under
+  ``torch.inference_mode``; until this benchmark it ran under ``torch.no_grad``), the guided field forced onto one
+  batched 2B forward, so that ``sample / ref`` is the sampler's overhead (target <= 1.03);
 * ``sample_field``: the same call with :class:`gf.guidance.GuidedField` (the condition stack built once per solve)
   patched into ``_integrate``: what the change proposed for ``gf/module.py`` would give;
 * ``sample_legacy``: the same call through the guided field and fixed-step loop as they were before this
@@ -26,10 +25,10 @@ Two measurements, each interleaved (A, B, C, D, A, B, ... after warm-up; medians
 
 * ``ratio*`` = ``g + overhead / ref``, with ``overhead`` = the variant minus ``ref`` around a **zero-cost net**
   (:class:`StubNet`, returning a fixed output: everything but the net's own work, ``--stub-repeats`` times),
-  ``ref`` the real net's, and ``g`` = ``net_nograd_vs_inference``: one forward of the real net under ``no_grad``
-  (how ``sample`` runs it) / under ``inference_mode`` (how ``ref`` runs it), interleaved, many repeats (1 for the
-  ``sample_im`` variant, which runs under inference mode). Precise where the direct ratio drowns in the load of a
-  shared CPU.
+  ``ref`` the real net's, and ``g`` = 1 for what runs the net under inference mode (``sample``, ``sample_field``)
+  and ``net_nograd_vs_inference`` for what ran it under ``no_grad`` (``ratio_nograd``: ``sample`` as it was
+  before it switched to inference mode; ``sample_legacy``): one forward of the real net under ``no_grad`` / under
+  ``inference_mode``, interleaved, many repeats. Precise where the direct ratio drowns in the load of a shared CPU.
 * ``direct_ratio*``: the variant / ``ref``, both with the real net (``--repeats``), where that fits
   ``--cell-budget-s`` (estimated 4 variants x repeats x NFE x forward). On a GPU this is the one to read (its
   overhead is host time that the GPU's queue can hide, which the zero-cost net cannot show).
@@ -169,7 +168,7 @@ def sync_free(module, kw, w, device) -> bool | str:
 
 
 def variants(module, field_module, legacy_module, kw, w, net, t2, x2, c2, null, gen):
-    """The timed callables for NFE ``n``: ref (bare 2B forwards), sample, sample_im, sample_field."""
+    """The timed callables for NFE ``n``: ref (bare 2B forwards), sample, sample_field, sample_legacy."""
 
     def ref(n):
         def go():
@@ -178,18 +177,14 @@ def variants(module, field_module, legacy_module, kw, w, net, t2, x2, c2, null, 
                     net(t2, x2, c2, null_mask=null)
         return go
 
-    def smp(m, n, im=False):
+    def smp(m, n):
         def go():
             gen.manual_seed(0)
-            if im:
-                with torch.inference_mode():
-                    m.sample(guidance=w, steps=n, solver="euler", generator=gen, **kw)
-            else:
-                m.sample(guidance=w, steps=n, solver="euler", generator=gen, **kw)
+            m.sample(guidance=w, steps=n, solver="euler", generator=gen, **kw)
         return go
 
-    return lambda n: {"ref": ref(n), "sample": smp(module, n), "sample_im": smp(module, n, True),
-                      "sample_field": smp(field_module, n), "sample_legacy": smp(legacy_module, n)}
+    return lambda n: {"ref": ref(n), "sample": smp(module, n), "sample_field": smp(field_module, n),
+                      "sample_legacy": smp(legacy_module, n)}
 
 
 def with_net(module, net):
@@ -235,7 +230,7 @@ def run_cell(name, module, field_module, legacy_module, b, nfes, repeats, stub_r
             row = {"net": name, "batch": b, "nfe": n, "guidance": w, "clock": c}
             # the sampler's own cost: the same calls around a zero-cost net (cheap, so many repeats)
             st = interleaved(stubbed(n), stub_repeats, warmup=1, sync=sy, clock=c)
-            over = {k: (st[k] - st["ref"]) for k in ("sample", "sample_im", "sample_field", "sample_legacy")}
+            over = {k: (st[k] - st["ref"]) for k in ("sample", "sample_field", "sample_legacy")}
             est = 5 * repeats * n * fwd
             if est > budget:  # the direct side-by-side timing only where it fits the budget
                 r, row["skipped"] = None, f"direct: est {est:.0f}s > {budget:.0f}s"
@@ -245,21 +240,20 @@ def run_cell(name, module, field_module, legacy_module, b, nfes, repeats, stub_r
             row.update({
                 "fwd_2b_ms": fwd * 1e3, "ref_ms": ref_s * 1e3, "overhead_ms_per_nfe": over["sample"] / n * 1e3,
                 "net_nograd_vs_inference": nograd,
-                "ratio": nograd + over["sample"] / ref_s, "ratio_im": 1 + over["sample_im"] / ref_s,
-                "ratio_field": nograd + over["sample_field"] / ref_s,
+                "ratio": 1 + over["sample"] / ref_s, "ratio_nograd": nograd + over["sample"] / ref_s,
+                "ratio_field": 1 + over["sample_field"] / ref_s,
                 "overhead_field_vs_sample": over["sample_field"] / over["sample"] if over["sample"] > 0 else None,
-                "overhead_im_vs_sample": over["sample_im"] / over["sample"] if over["sample"] > 0 else None,
                 "ratio_legacy": nograd + over["sample_legacy"] / ref_s, "overhead_ms_per_nfe_legacy": over["sample_legacy"] / n * 1e3,
                 "overhead_sample_vs_legacy": over["sample"] / over["sample_legacy"] if over["sample_legacy"] > 0 else None,
             })
             if r is not None:
-                row.update({"direct_ratio": r["sample"][c] / r["ref"][c], "direct_ratio_im": r["sample_im"][c] / r["ref"][c],
+                row.update({"direct_ratio": r["sample"][c] / r["ref"][c],
                             "direct_ratio_field": r["sample_field"][c] / r["ref"][c],
                             "direct_ratio_legacy": r["sample_legacy"][c] / r["ref"][c],
                             "direct_ratio_wall": r["sample"]["wall"] / r["ref"]["wall"]})
             if n == nfes[0]:
                 row.update({f"ops_per_nfe_{k}": ops_per_nfe(lambda m, k=k: stubbed(m)[k])
-                            for k in ("sample", "sample_im", "sample_field", "sample_legacy")})
+                            for k in ("sample", "sample_field", "sample_legacy")})
             row["sync_free"] = ok
             rows.append(row)
             print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
@@ -296,8 +290,8 @@ def main(argv=None) -> list[dict]:
             write_table(rows, a.out)  # partial results survive a time limit
     meta = machine(a.threads, a.device)
     write_results(rows, a.out, meta, ["net", "batch", "nfe", "fwd_2b_ms", "overhead_ms_per_nfe", "overhead_ms_per_nfe_legacy",
-                                      "net_nograd_vs_inference", "ratio", "ratio_legacy", "ratio_im", "ratio_field", "direct_ratio",
-                                      "direct_ratio_legacy", "direct_ratio_im", "direct_ratio_field", "ops_per_nfe_sample",
+                                      "net_nograd_vs_inference", "ratio", "ratio_nograd", "ratio_legacy", "ratio_field", "direct_ratio",
+                                      "direct_ratio_legacy", "direct_ratio_field", "ops_per_nfe_sample",
                                       "ops_per_nfe_sample_legacy", "ops_per_nfe_sample_field", "sync_free", "skipped"])
     return rows
 

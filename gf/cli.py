@@ -42,7 +42,8 @@ from gf.distributed import distributed_context
 from gf.errors import reporting_errors
 from gf.hardware import check_hardware
 from gf.module import GuidedFlowModule
-from gf.parsing import OneLineArgumentParser, guidance_list, int_list, positive_int, solver_name
+from gf.parsing import (OneLineArgumentParser, add_precision_argument, guidance_list, int_list, positive_int,
+                        solver_name)
 
 __all__ = ["GFCLI", "main", "sample_main", "evaluate_main"]
 
@@ -136,6 +137,7 @@ def sample_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-std", type=float, default=1.0, help="std of the starting noise (low temperature < 1)")
     p.add_argument("--batch-size", type=positive_int, default=1024)
     p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    add_precision_argument(p)
     p.add_argument("--out", default=None, help="samples file, .pt or .npz (default: next to the checkpoint)")
     p.add_argument("--png", default=None, help="figure path (default: the samples file with .png)")
     p.add_argument(TRUST_FLAG, action="store_true",
@@ -198,7 +200,8 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     from gf.solvers import check_method
 
     ckpt = resolve_checkpoint(args.ckpt)
-    module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None)
+    module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None,
+                         precision=args.precision)
     if args.solver is not None:  # ddpm/ddim need a diffusion checkpoint
         try:
             check_method(args.solver, getattr(module, "extra_solvers", ()))
@@ -216,6 +219,7 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     if result is None:  # not rank 0: rank 0 has every batch and writes the files
         return {}
     result.meta["checkpoint"] = str(ckpt)
+    result.meta["precision"] = module.sample_precision
     out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + "_samples.pt")
     save_samples(result, out)
     png = Path(args.png) if args.png else out.with_suffix(".png")

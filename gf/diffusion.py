@@ -85,6 +85,8 @@ class DiffusionModule(GuidedFlowModule):
         prediction: str = "epsilon",
         ddim_eps: str | None = None,
         nonfinite: str = "error",
+        compile: bool | dict[str, Any] = False,
+        sample_precision: str = "32",
     ) -> None:
         super().__init__(
             net=net,
@@ -97,6 +99,8 @@ class DiffusionModule(GuidedFlowModule):
             sample_steps=sample_steps,
             sample_solver=sample_solver,
             nonfinite=nonfinite,
+            compile=compile,
+            sample_precision=sample_precision,
         )
         alpha0 = float(self.scheduler(torch.tensor(0.0)).alpha_t)
         if not alpha0 > 0:

@@ -10,11 +10,12 @@ precision, global batch) and the exact overrides that run it on the machine at h
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any, Sequence
 
 from gf.errors import GFError
 
-__all__ = ["check_hardware", "wanted_devices", "available_gpus"]
+__all__ = ["check_hardware", "wanted_devices", "available_gpus", "cpu_native_bf16"]
 
 #: environment variables a multi-node launcher sets (torchrun, SLURM, Lightning's own launcher, LSF, Open MPI)
 LAUNCHER_ENV = ("WORLD_SIZE", "SLURM_NTASKS", "NODE_RANK", "LOCAL_RANK", "MASTER_ADDR", "LSB_JOBID",
@@ -32,6 +33,22 @@ def available_gpus(accelerator: str) -> int:
     if accelerator in ("gpu", "mps") and mps is not None and mps.is_available():
         return 1
     return 0
+
+
+def cpu_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU has bf16 arithmetic (x86 ``avx512_bf16`` or ``amx_bf16``; ``None``: not known here).
+
+    Without it, bf16 autocast on the CPU is emulated, and can be slower than fp32.
+    """
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"avx512_bf16", "amx_bf16"})
+    except OSError:
+        pass
+    return None
 
 
 def wanted_devices(devices: Any) -> tuple[int | None, int]:
@@ -120,6 +137,12 @@ def check_hardware(config: Any, subcommand: str = "fit", config_files: Sequence[
                 f"node(s) run it as is (several nodes: torchrun or sbatch, see the README section "
                 f"'Training on many nodes')"
             )
+    on_cpu = accelerator == "cpu" or (accelerator == "auto" and available_gpus("gpu") == 0)
+    if on_cpu and str(precision).startswith("bf16") and cpu_native_bf16() is False:
+        fp32 = _flags([("trainer.precision", "32-true")])
+        print(f"{cmd}: trainer.precision={precision} on a CPU without bf16 arithmetic (no avx512_bf16/amx_bf16 "
+              f"in /proc/cpuinfo): bf16 is emulated and may be slower than fp32; {fp32} trains in fp32",
+              file=sys.stderr)
     if nodes > 1 and not any(os.environ.get(v) for v in LAUNCHER_ENV):
         raise GFError(
             f"{where} wants {wants}, but this process was not started by a multi-node launcher (no WORLD_SIZE, "

@@ -44,6 +44,7 @@ from gf.checkpoint import check_state_dict, read_checkpoint, resolve_checkpoint,
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
+from gf.precision import check_precision, sampling_autocast
 from gf.schedules import GuidanceSchedule, parse_guidance
 from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_method, check_steps, odeint
 from gf.step_rng import seed_torch, step_seed
@@ -66,6 +67,16 @@ def unpack_batch(batch: Any) -> tuple[Tensor, Any]:
     if isinstance(batch, (list, tuple)) and 1 <= len(batch) <= 2:
         return batch[0], (batch[1] if len(batch) == 2 else None)
     raise TypeError(f"cannot read a batch of type {type(batch).__name__}; expected (x, cond), x, or {{'x', 'cond'}}")
+
+
+def _out_of_inference(value: Any) -> Any:
+    """An ordinary copy of a tensor made under ``torch.inference_mode`` (lists and tuples element-wise); unchanged
+    when the caller itself runs in inference mode (the RL planner), where a copy would be one too."""
+    if isinstance(value, Tensor):
+        return value.clone() if value.is_inference() and not torch.is_inference_mode_enabled() else value
+    if isinstance(value, (list, tuple)):
+        return type(value)(_out_of_inference(v) for v in value)
+    return value
 
 
 def _class_spec(obj: Any) -> dict[str, Any] | None:
@@ -184,6 +195,13 @@ class GuidedFlowModule(LightningModule):
             ``FloatingPointError`` naming the step and the batch's source; ``"skip"`` skips the batch (no
             backward, no weight change) and counts it in ``nonfinite_skipped`` (logged as
             ``train/nonfinite_skipped``, kept in checkpoints). See :meth:`guard_loss`.
+        compile: compile the network with ``torch.compile`` (``nn.Module.compile``: in place, so checkpoints,
+            EMA copies and ``state_dict`` keys are unchanged) for training and sampling; ``True`` or a dict of
+            ``torch.compile`` options (``{"mode": "max-autotune"}``). The first forward of each shape compiles
+            (minutes on a CPU); ``bench/fast_paths.py`` reports that time and the gain. Checkpoints record it;
+            ``load_from_checkpoint(path, compile=False)`` loads one uncompiled.
+        sample_precision: ``"32"`` or ``"bf16"``: the network's forwards in :meth:`sample` under bf16 autocast
+            (:mod:`gf.precision`; the solver state stays fp32). Training precision is ``trainer.precision``.
     """
 
     #: samplers this class has beyond :data:`gf.solvers.METHODS` (``DiffusionModule``: ddpm, ddim)
@@ -201,6 +219,8 @@ class GuidedFlowModule(LightningModule):
         sample_steps: int = 10,
         sample_solver: str = "euler",
         nonfinite: str = "error",
+        compile: bool | dict[str, Any] = False,
+        sample_precision: str = "32",
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
@@ -211,8 +231,14 @@ class GuidedFlowModule(LightningModule):
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} sample_solver: {e}") from None
         check_steps(sample_steps, f"{type(self).__name__} sample_steps")
+        self.sample_precision = check_precision(sample_precision, f"{type(self).__name__} sample_precision")
+        if not isinstance(compile, (bool, dict)):
+            raise TypeError(f"{type(self).__name__} compile must be true, false or a dict of torch.compile "
+                            f"options; got {compile!r}")
         self._save_hparams()
         self.net = net
+        if compile:
+            net.compile(**(compile if isinstance(compile, dict) else {}))
         self.scheduler = scheduler if scheduler is not None else CondOTScheduler()
         self.path = AffineGaussianPath(self.scheduler)
         self.p_uncond = float(p_uncond)
@@ -518,7 +544,6 @@ class GuidedFlowModule(LightningModule):
         p = next(self.parameters())
         return noise_std * torch.randn((n, *shape), device=p.device, dtype=p.dtype, generator=generator)
 
-    @torch.no_grad()
     def sample(
         self,
         cond: Any = None,
@@ -536,6 +561,7 @@ class GuidedFlowModule(LightningModule):
         rtol: float = 1e-5,
         return_trajectory: bool = False,
         return_solution: bool = False,
+        precision: str | None = None,
     ) -> Tensor | ODESolution:
         """Sample ``x1`` by integrating the guided field from ``x0 ~ N(0, noise_std^2 I)`` (``w = 1``: unguided).
 
@@ -546,17 +572,26 @@ class GuidedFlowModule(LightningModule):
         ``solver`` is any :data:`gf.solvers.METHODS`; adaptive ones ignore ``steps``; ``t_grid`` replaces the
         uniform grid. ``known`` (a :class:`gf.solvers.Known` or ``(mask, values)``) holds coordinates fixed.
         The NFE used is stored in ``self.last_nfe``; ``return_solution=True`` returns the whole
-        :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``).
+        :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``). ``precision``
+        (default ``sample_precision``): ``"32"``, or ``"bf16"`` autocast for the network (:mod:`gf.precision`).
+
+        The solve runs under ``torch.inference_mode`` (no autograd bookkeeping per operator: 3 % of a batch-1
+        U-Net forward, ``bench/sampler_overhead.py``); the results are copied out of it once, so they are
+        ordinary tensors that can be modified in place or enter autograd.
         """
         guidance = self.sample_guidance if guidance is None else parse_guidance(guidance)
         solver = self.sample_solver if solver is None else solver
         steps = self.sample_steps if steps is None else steps
-        if x0 is None:
-            x0 = self._noise(cond, num_samples, shape, noise_std, generator)
-        sol = self._integrate(
-            x0, cond, guidance, steps=steps, solver=solver, generator=generator, t_grid=t_grid, known=known,
-            atol=atol, rtol=rtol, return_trajectory=return_trajectory,
-        )
+        precision = self.sample_precision if precision is None else check_precision(precision)
+        with torch.inference_mode():
+            if x0 is None:
+                x0 = self._noise(cond, num_samples, shape, noise_std, generator)
+            with sampling_autocast(precision, x0.device):
+                sol = self._integrate(
+                    x0, cond, guidance, steps=steps, solver=solver, generator=generator, t_grid=t_grid,
+                    known=known, atol=atol, rtol=rtol, return_trajectory=return_trajectory,
+                )
+        sol = ODESolution(*(_out_of_inference(v) for v in (sol.x, sol.nfe, sol.t, sol.trajectory)))
         self.last_nfe = sol.nfe
         return sol if return_solution else sol.x
 

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 
+from gf.precision import SAMPLE_PRECISIONS
 from gf.schedules import parse_guidance
 
 __all__ = ["OneLineArgumentParser", "positive_int", "float_list", "int_list", "positive_int_list", "solver_name",
-           "str_list", "guidance_list"]
+           "str_list", "guidance_list", "add_precision_argument"]
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -82,3 +83,10 @@ def guidance_list(text: str) -> list:
         return [parse_guidance(v) for v in str_list(text)]
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_precision_argument(parser: argparse.ArgumentParser) -> None:
+    """``--precision 32|bf16``: the network's forwards while sampling (:mod:`gf.precision`)."""
+    parser.add_argument("--precision", choices=SAMPLE_PRECISIONS, default=None,
+                        help="sampling precision: 32, or bf16 autocast for the network (the solver stays fp32); "
+                             "default: the checkpoint's sample_precision")

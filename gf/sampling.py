@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 from gf.checkpoint import resolve_checkpoint  # re-exported: gf.sampling.resolve_checkpoint
 from gf.distributed import DistContext, gather_ordered, split_indices
 from gf.nets.embeddings import ClassEmbedding
+from gf.precision import check_precision
 from gf.schedules import guidance_label, parse_guidance
 
 __all__ = ["resolve_checkpoint", "load_module", "default_device", "class_conditions", "SweepResult", "sample_sweep",
@@ -27,8 +28,11 @@ def default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
-def load_module(ckpt: str | Path, device: torch.device | str | None = None, trust: bool | None = None):
+def load_module(ckpt: str | Path, device: torch.device | str | None = None, trust: bool | None = None,
+                precision: str | None = None):
     """Load a :class:`gf.module.GuidedFlowModule` (or subclass) from ``ckpt`` alone; yields the EMA weights.
+
+    ``precision`` (``"32"``, ``"bf16"``) replaces the checkpoint's ``sample_precision`` (:mod:`gf.precision`).
 
     ``ckpt`` may be a directory: its newest ``last*.ckpt`` is used (see :func:`resolve_checkpoint`). It is read
     with ``weights_only=True`` unless ``trust`` (``None``: ``GF_TRUST_CHECKPOINT``, set by ``--trust-checkpoint``);
@@ -39,6 +43,8 @@ def load_module(ckpt: str | Path, device: torch.device | str | None = None, trus
     ckpt = resolve_checkpoint(ckpt)
     device = torch.device(device) if device is not None else default_device()
     module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device, trust=trust)
+    if precision is not None:
+        module.sample_precision = check_precision(precision)
     return module.to(device).eval()
 
 
@@ -87,10 +93,12 @@ def sample_sweep(
     batch_size: int = 1024,
     progress: bool | str = False,
     dist: DistContext | None = None,
+    precision: str | None = None,
 ) -> SweepResult | None:
     """Sample the same noise under each guidance weight or schedule (so panels differ only by ``w``), in batches.
 
-    ``progress`` shows a tqdm bar over weights x batches on stderr (a string is its label).
+    ``progress`` shows a tqdm bar over weights x batches on stderr (a string is its label). ``precision``
+    (``"32"``, ``"bf16"``; default: the module's ``sample_precision``) is passed to ``module.sample``.
 
     ``dist`` (:mod:`gf.distributed`) splits the batches across ranks, round-robin: every rank draws the same
     starting noise of all ``n`` samples, samples its batches (each with its own generator, :func:`batch_seed`)
@@ -124,7 +132,7 @@ def sample_sweep(
             gen = torch.Generator(device=device).manual_seed(batch_seed(seed, b))  # for stochastic samplers (DDPM)
             sol = module.sample(
                 cond=c, guidance=w, steps=steps, solver=solver, x0=x0[i : i + batch_size].to(device),
-                generator=gen, return_solution=True,
+                generator=gen, return_solution=True, precision=precision,
             )
             xs.append(sol.x.cpu())
             batch_nfe.append(sol.nfe)
@@ -147,6 +155,7 @@ def sample_sweep(
         "solver": solver if solver is not None else module.sample_solver,
         "seed": seed,
         "noise_std": noise_std,
+        "precision": precision if precision is not None else module.sample_precision,
         "nfe_per_batch": per_batch,
     }
     return SweepResult(samples=torch.stack(out), guidance=[guidance_label(w) for w in guidance], cond=cond, nfe=nfes, meta=meta)

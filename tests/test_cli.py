@@ -100,6 +100,20 @@ def test_sample_takes_guidance_schedules(trained):
     assert bad.returncode == 2 and "interval takes 3 numbers" in bad.stderr
 
 
+def test_sample_in_bf16(trained):
+    outs = {}
+    for precision in ("32", "bf16"):
+        outs[precision] = trained / f"p{precision}.pt"
+        proc = gf("sample", "--ckpt", trained / "run" / "checkpoints", "--guidance", "2", "--num-samples", 30,
+                  "--steps", 4, "--solver", "euler", "--precision", precision, "--out", outs[precision], cwd=trained)
+        assert json.loads(proc.stdout.strip().splitlines()[-1])["precision"] == precision
+    x32, x16 = (torch.load(outs[p], weights_only=False)["samples"] for p in ("32", "bf16"))
+    rel = float((x16 - x32).norm() / x32.norm())
+    assert 0 < rel < 0.05, rel  # the same noise; bf16 rounding only
+    bad = gf("sample", "--ckpt", trained / "run" / "checkpoints", "--precision", "fp16", cwd=trained, check=False)
+    assert bad.returncode == 2 and "--precision: invalid choice: 'fp16'" in bad.stderr
+
+
 def test_evaluate_toy2d(trained):
     out = trained / "eval"
     gf("evaluate", "--task", "toy2d", "--ckpt", trained / "run" / "checkpoints" / "last.ckpt",

@@ -81,6 +81,23 @@ def test_hardware_check_multi_node_without_a_launcher(monkeypatch):
     hardware.check_hardware(cfg)
 
 
+def test_hardware_check_warns_of_emulated_bf16_on_a_cpu(monkeypatch, tmp_path, capsys):
+    from gf import hardware
+
+    with_bf16, without = tmp_path / "a", tmp_path / "b"
+    with_bf16.write_text("processor: 0\nflags\t\t: fpu avx512f avx512_bf16 avx512_vnni\n")
+    without.write_text("processor: 0\nflags\t\t: fpu avx2 fma\n")
+    assert hardware.cpu_native_bf16(str(with_bf16)) is True
+    assert hardware.cpu_native_bf16(str(without)) is False
+    assert hardware.cpu_native_bf16(str(tmp_path / "missing")) is None
+    cfg = {"trainer": {"accelerator": "cpu", "devices": 1, "precision": "bf16-mixed"}}
+    for native, warned in ((False, True), (True, False), (None, False)):
+        monkeypatch.setattr(hardware, "cpu_native_bf16", lambda native=native: native)
+        hardware.check_hardware(cfg, "fit", ["my.yaml"])
+        err = capsys.readouterr().err
+        assert (("bf16 is emulated" in err and "--trainer.precision 32-true" in err) if warned else err == "")
+
+
 @pytest.mark.parametrize("devices, expected", [("auto", (None, 1)), (-1, (None, 1)), (8, (8, 8)), ("2", (2, 2)),
                                                ([0, 3], (2, 4)), ("1,2", (2, 3))])
 def test_wanted_devices(devices, expected):

@@ -11,6 +11,7 @@ from lightning.pytorch.callbacks import WeightAveraging
 from lightning.pytorch.loggers import TensorBoardLogger
 
 from gf.plotting import plot_samples
+from gf.precision import check_precision
 from gf.sampling import sample_sweep
 
 
@@ -39,11 +40,14 @@ class SampleGridCallback(Callback):
     training images (in-memory DataModules): the domain FD in a real-data classifier's features
     (``fd_classifier``, from ``tools/train_classifier.py``) and/or Inception FID (``fid: true``; about 3 minutes
     per 1,000 images on 2 CPU cores). Reference statistics are cached in ``{default_root_dir}/fid_refs``.
+    ``precision`` (``"32"``, ``"bf16"``; default: the module's ``sample_precision``) is the grid's sampling
+    precision (:mod:`gf.precision`).
     """
 
     def __init__(self, guidance: Sequence[float | str] = (1.0, 2.0, 3.0), every_n_steps: int = 1000, steps: int = 20,
                  solver: str = "midpoint", num_classes: int = 10, seed: int = 0, fd_classifier: str | None = None,
-                 fid: bool = False, fd_samples: int = 200, fd_ref_num: int = 1000, per_class: int = 8) -> None:
+                 fid: bool = False, fd_samples: int = 200, fd_ref_num: int = 1000, per_class: int = 8,
+                 precision: str | None = None) -> None:
         super().__init__()
         if per_class < 1:
             raise ValueError(f"SampleGridCallback: per_class must be >= 1, got {per_class}")
@@ -51,6 +55,7 @@ class SampleGridCallback(Callback):
         self.guidance, self.every_n_steps, self.steps, self.solver = list(guidance), every_n_steps, steps, solver
         self.num_classes, self.seed, self.fd_classifier, self.fid = num_classes, seed, fd_classifier, fid
         self.fd_samples, self.fd_ref_num = fd_samples, fd_ref_num
+        self.precision = check_precision(precision, "SampleGridCallback precision") if precision is not None else None
         self._extractors = None
 
     def _log(self, trainer, pl_module, tag: str) -> None:
@@ -62,12 +67,14 @@ class SampleGridCallback(Callback):
         if reused:
             res = self._grid[1]
         else:
-            res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed)
+            res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed,
+                               precision=self.precision)
             self._grid = (trainer.global_step, res)
         out = Path(trainer.default_root_dir) / "samples"
         if trainer.is_global_zero:
             plot_samples(res.samples, res.guidance, cond, out / f"{tag}.png", nfe=res.nfe,
-                         title=f"step {trainer.global_step}, {self.solver} {self.steps} steps (EMA)",
+                         title=f"step {trainer.global_step}, {self.solver} {self.steps} steps (EMA"
+                               f"{', ' + res.meta['precision'] if res.meta['precision'] != '32' else ''})",
                          per_class=self.per_class)
             # rows = classes; each row holds the per_class samples of every weight, weight-major
             w, n = res.samples.shape[:2]
@@ -96,7 +103,8 @@ class SampleGridCallback(Callback):
             cache = Path(trainer.default_root_dir) / "fid_refs"
             self._refs = {k: reference_stats(e, real, name, cache)[:3] for k, e in self._extractors.items()}
         cond = torch.arange(self.fd_samples) % self.num_classes
-        res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed + 7)
+        res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed + 7,
+                           precision=self.precision)
         for key, ext in self._extractors.items():
             for i, w in enumerate(res.guidance):
                 value = frechet_distance(ext, self._refs[key], res.samples[i])

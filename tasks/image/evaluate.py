@@ -27,7 +27,7 @@ import torch
 from lightning.pytorch import LightningDataModule
 
 from gf.checkpoint import read_checkpoint, trusted
-from gf.parsing import guidance_list, int_list
+from gf.parsing import add_precision_argument, guidance_list, int_list
 from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
 from gf.distributed import broadcast_from_rank0, current
 from gf.results import format_table, write_table
@@ -114,6 +114,7 @@ class ImageTask(Task):
         parser.add_argument("--seed", type=int, default=0)
         parser.add_argument("--batch-size", type=int, default=250)
         parser.add_argument("--device", default=None)
+        add_precision_argument(parser)
         parser.add_argument("--out", default="results/image_eval", help="output prefix")
         parser.add_argument("--resume", action="store_true",
                             help="keep the rows already in {out}.json and only compute the missing cells")
@@ -166,17 +167,18 @@ class ImageTask(Task):
 
     @staticmethod
     def _key(row: dict) -> tuple:
-        return (row["checkpoint"], row["solver"], row["steps"], row["guidance"], row["num_samples"], row["seed"])
+        return (row["checkpoint"], row["solver"], row["steps"], row["guidance"], row["num_samples"], row["seed"],
+                row.get("precision", "32"))
 
-    def _cached(self, ckpt, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
+    def _cached(self, ckpt, solver, steps, guidance, n, seed, precision, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
-        found = [self.done.get((str(ckpt), solver, steps, guidance_label(w), n, seed)) for w in guidance]
+        found = [self.done.get((str(ckpt), solver, steps, guidance_label(w), n, seed, precision)) for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
         return None
 
     def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> None:
-        module = load_module(ckpt, device=self.ctx.resolve_device(args.device))
+        module = load_module(ckpt, device=self.ctx.resolve_device(args.device), precision=args.precision)
         method = method_name(module)
         dm = load_datamodule(ckpt)
         dm.setup()
@@ -195,7 +197,8 @@ class ImageTask(Task):
             budgets = budgets_of(solver, args)
             for steps in budgets:
                 self._cell += 1
-                cached = self._cached(ckpt, solver, steps, args.guidance, int(labels.numel()), args.seed, metrics)
+                cached = self._cached(ckpt, solver, steps, args.guidance, int(labels.numel()), args.seed,
+                                      module.sample_precision, metrics)
                 if cached is not None:
                     rows += cached
                     continue
@@ -206,6 +209,7 @@ class ImageTask(Task):
                 for i, w in enumerate(res.guidance):
                     row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
                            "num_samples": int(labels.numel()), "seed": args.seed, "checkpoint": str(ckpt),
+                           "precision": module.sample_precision,
                            "reference": f"{dataset}[:{real.shape[0]}]"}
                     if isinstance(module, DiffusionModule):
                         row.update(prediction=module.prediction, ddim_eps=module.ddim_eps, clip_x1=module.clip_x1)

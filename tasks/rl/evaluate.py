@@ -35,7 +35,7 @@ import torch
 
 from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
 from gf.distributed import DistContext, broadcast_from_rank0, current, gather_ordered, split_indices
-from gf.parsing import float_list, guidance_list, int_list, str_list
+from gf.parsing import add_precision_argument, float_list, guidance_list, int_list, str_list
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint
 from gf.schedules import guidance_label
@@ -170,7 +170,8 @@ def _cells(args, is_diffusion: bool, module_scheduler=None):
 def _key(row: dict) -> tuple:
     return tuple(str(row.get(k)) for k in ("checkpoint", "env", "episodes", "seed", "rtg", "guidance", "solver",
                                              "steps", "noise_std", "temperature", "replan_every", "warm_start",
-                                             "max_episode_steps", "ref_scores", "clip_x1", "envs"))  # prediction: by ckpt
+                                             "max_episode_steps", "ref_scores", "clip_x1", "envs")  # prediction: by ckpt
+                 ) + (str(row.get("precision", "32")),)  # rows from before --precision were fp32
 
 
 class RLTask(Task):
@@ -212,6 +213,7 @@ class RLTask(Task):
         parser.add_argument("--ref-scores", choices=["d4rl", "minari"], default="d4rl",
                             help="reference scores for normalization (default D4RL's)")
         parser.add_argument("--device", default=None)
+        add_precision_argument(parser)
         parser.add_argument("--out", default="results/rl/eval", help="output prefix (.csv, .json)")
         parser.add_argument("--resume", action="store_true", help="skip the settings already in {out}.json")
         parser.add_argument("--no-progress", action="store_true")
@@ -226,7 +228,7 @@ class RLTask(Task):
                   f"--envs K < --episodes so that every rank gets a chunk (--envs changes the results, the number "
                   "of ranks does not)", file=sys.stderr)
         ckpt = resolve_checkpoint(args.ckpt)
-        module = load_module(ckpt, device=ctx.resolve_device(args.device))
+        module = load_module(ckpt, device=ctx.resolve_device(args.device), precision=args.precision)
         meta = getattr(module, "rl_meta", None)
         if not meta:
             raise SystemExit(f"gf evaluate --task rl: {ckpt} holds no RL metadata (checkpoint['gf_rl']); train it "
@@ -258,7 +260,7 @@ class RLTask(Task):
                 "replan_every": s.replan_every, "warm_start": s.warm_start,
                 "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores,
                 "clip_x1": getattr(module, "clip_x1", None), "prediction": getattr(module, "prediction", "velocity"),
-                "envs": envs,
+                "envs": envs, "precision": module.sample_precision,
             }
             if _key(row) in done:
                 continue

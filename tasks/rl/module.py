@@ -210,10 +210,13 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         idm_lr: float = 1e-4,
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
+        compile: bool | dict[str, Any] = False,
+        sample_precision: str = "32",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite)
+                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
+                         sample_precision=sample_precision)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
 
 
@@ -247,10 +250,13 @@ class DiffusionPlanner(PlannerParts, DiffusionModule):
         idm_lr: float = 1e-4,
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
+        compile: bool | dict[str, Any] = False,
+        sample_precision: str = "32",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
                          sample_steps=sample_steps, sample_solver=sample_solver, temperature=temperature,
                          clip_x1=clip_x1, ode_t_max=ode_t_max, prediction=prediction, ddim_eps=ddim_eps,
-                         nonfinite=nonfinite)
+                         nonfinite=nonfinite, compile=compile,
+                         sample_precision=sample_precision)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)

@@ -120,10 +120,13 @@ class TTSFlowModule(GuidedFlowModule):
         sample_steps: int = 16,
         sample_solver: str = "midpoint",
         nonfinite: str = "error",
+        compile: bool | dict[str, Any] = False,
+        sample_precision: str = "32",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite)
+                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
+                         sample_precision=sample_precision)
         lo, hi = (float(v) for v in mask_fraction)
         if not 0.0 < lo <= hi <= 1.0:
             raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")
