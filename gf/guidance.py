@@ -285,15 +285,17 @@ _NULL_MASKS: dict[tuple[int, torch.device], Tensor] = {}
 def _null_mask(b: int, device: torch.device) -> Tensor:
     """The ``2B`` null mask of a stacked batch (``False`` x B, then ``True`` x B), built once per size and device.
 
-    Nets read it and never write it (the contract of :mod:`gf.nets.base`), so one tensor serves every call.
+    Nets read it and never write it (the contract of :mod:`gf.nets.base`), so one tensor serves every call. It is
+    built outside inference mode (sampling runs in it), so that a later call with autograd on can save it for backward.
     """
     key = (b, torch.device(device))
     mask = _NULL_MASKS.get(key)
     if mask is None:
         if len(_NULL_MASKS) >= 64:
             _NULL_MASKS.clear()
-        mask = torch.zeros(2 * b, dtype=torch.bool, device=device)
-        mask[b:] = True
+        with torch.inference_mode(False):
+            mask = torch.zeros(2 * b, dtype=torch.bool, device=device)
+            mask[b:] = True
         _NULL_MASKS[key] = mask
     return mask
 

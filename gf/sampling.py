@@ -29,10 +29,12 @@ def default_device() -> torch.device:
 
 
 def load_module(ckpt: str | Path, device: torch.device | str | None = None, trust: bool | None = None,
-                precision: str | None = None):
+                precision: str | None = None, compile: bool = False):
     """Load a :class:`gf.module.GuidedFlowModule` (or subclass) from ``ckpt`` alone; yields the EMA weights.
 
     ``precision`` (``"32"``, ``"bf16"``) replaces the checkpoint's ``sample_precision`` (:mod:`gf.precision`).
+    The net is not compiled, even if it was trained with ``compile: true``, unless ``compile`` (compiling costs
+    minutes on a CPU and needs a working inductor toolchain).
 
     ``ckpt`` may be a directory: its newest ``last*.ckpt`` is used (see :func:`resolve_checkpoint`). It is read
     with ``weights_only=True`` unless ``trust`` (``None``: ``GF_TRUST_CHECKPOINT``, set by ``--trust-checkpoint``);
@@ -42,7 +44,7 @@ def load_module(ckpt: str | Path, device: torch.device | str | None = None, trus
 
     ckpt = resolve_checkpoint(ckpt)
     device = torch.device(device) if device is not None else default_device()
-    module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device, trust=trust)
+    module = GuidedFlowModule.load_from_checkpoint(ckpt, map_location=device, trust=trust, compile=compile)
     if precision is not None:
         module.sample_precision = check_precision(precision)
     return module.to(device).eval()

@@ -39,6 +39,22 @@ def test_a_caller_in_inference_mode_gets_the_solution_without_a_copy():
     assert x.is_inference()
 
 
+def test_guided_velocity_with_autograd_after_a_sample():
+    from gf.guidance import guided_velocity
+    from gf.nets.embeddings import VectorEmbedding
+
+    m = module()
+    m.sample(cond=torch.tensor([0, 1, 2]), guidance=2.0, steps=2, solver="euler")  # caches the 2B null mask
+    emb = VectorEmbedding(1, 8)  # torch.where(null, param, ...) saves the mask for backward
+    x = torch.randn(3, 2, requires_grad=True)
+
+    def net(t, x, cond, null_mask=None):
+        return x * emb(cond, null_mask).sum(-1, keepdim=True)
+
+    guided_velocity(net, torch.tensor(0.5), x, torch.rand(3, 1), 2.0, batched=True).sum().backward()
+    assert x.grad is not None
+
+
 def test_sample_runs_the_net_in_inference_mode():
     m = module()
     seen = []
