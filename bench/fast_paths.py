@@ -7,8 +7,8 @@ For each shipped net (untrained weights, unless ``--ckpt NAME=PATH`` gives train
 interleaved after warm-up (``bench/timing.py``), on the wall clock (``--clock``; process CPU time for one thread on a
 CPU, where it is steadier under other processes' load):
 
-* ``train``: one step of the module's own loss (CFM / eps, per-sample dropout), backward and the config's
-  optimizer, at the config's batch size: ``fp32`` eager; ``bf16`` under ``torch.autocast(bfloat16)``, which is
+* ``train``: one step of the module's flow loss (CFM / eps, per-sample dropout; the RL inverse-dynamics loss is
+  left out), backward and Adam at the config's learning rate, at the config's batch size: ``fp32`` eager; ``bf16`` under ``torch.autocast(bfloat16)``, which is
   what Lightning's ``trainer.precision: bf16-mixed`` runs; with ``--compile`` also ``compile`` and
   ``compile_bf16`` (``GuidedFlowModule(compile=True)``, i.e. ``nn.Module.compile``; ``--compile-mode
   reduce-overhead`` is ``compile: {mode: reduce-overhead}``, which captures CUDA graphs on a GPU);
