@@ -70,12 +70,10 @@ def unpack_batch(batch: Any) -> tuple[Tensor, Any]:
 
 
 def _out_of_inference(value: Any) -> Any:
-    """An ordinary copy of a tensor made under ``torch.inference_mode`` (lists and tuples element-wise); unchanged
-    when the caller itself runs in inference mode (the RL planner), where a copy would be one too."""
-    if isinstance(value, Tensor):
-        return value.clone() if value.is_inference() and not torch.is_inference_mode_enabled() else value
-    if isinstance(value, (list, tuple)):
-        return type(value)(_out_of_inference(v) for v in value)
+    """An ordinary copy of a tensor made under ``torch.inference_mode``; anything else, or any tensor when the caller
+    itself runs in inference mode (the RL planner, where a copy would be one too), unchanged."""
+    if isinstance(value, Tensor) and value.is_inference() and not torch.is_inference_mode_enabled():
+        return value.clone()
     return value
 
 
