@@ -12,7 +12,7 @@ from gf.precision import SAMPLE_PRECISIONS
 from gf.schedules import parse_guidance
 
 __all__ = ["OneLineArgumentParser", "positive_int", "float_list", "int_list", "positive_int_list", "solver_name",
-           "str_list", "guidance_list", "add_precision_argument"]
+           "str_list", "guidance_value", "guidance_list", "add_precision_argument"]
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -75,6 +75,14 @@ def solver_name(text: str) -> str:
 def str_list(text: str) -> list[str]:
     """``"a, b"`` -> ``["a", "b"]``."""
     return [v.strip() for v in text.split(",") if v.strip()]
+
+
+def guidance_value(text: str):
+    """One guidance weight or schedule: ``"2"`` -> ``2.0``, ``"interval:2.0:0.2:0.8"`` -> ``IntervalGuidance``."""
+    try:
+        return parse_guidance(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def guidance_list(text: str) -> list:

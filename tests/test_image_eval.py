@@ -90,6 +90,12 @@ def test_inception_extractor_runs():
     x = torch.rand(3, 1, 32, 32) * 2 - 1
     f = ext(x)
     assert f.shape == (3, 2048) and torch.isfinite(f).all() and f.abs().sum() > 0
+    # the extractor feeds the model a channels-last batch (faster on CPU): the same features as NCHW
+    u = torch.nn.functional.interpolate(torch.round((x.repeat(1, 3, 1, 1) + 1) * 127.5), size=(299, 299),
+                                        mode="bilinear", align_corners=False)
+    with torch.no_grad():
+        ref = ext.model(((u - 128.0) / 128.0).contiguous()).flatten(1)
+    assert torch.allclose(f, ref, rtol=1e-4, atol=1e-4)
 
 
 TINY_CONFIG = """

@@ -7,7 +7,7 @@ import torch
 
 from gf.guidance import guided_velocity
 from gf.module import GuidedFlowModule
-from gf.parsing import guidance_list
+from gf.parsing import guidance_list, guidance_value
 from gf.schedules import (
     ConstantGuidance,
     IntervalGuidance,
@@ -54,10 +54,13 @@ def test_parse_guidance_errors(spec, msg):
         parse_guidance(spec)
     with pytest.raises(argparse.ArgumentTypeError, match="guidance"):
         guidance_list(f"1,{spec}")
+    with pytest.raises(argparse.ArgumentTypeError, match="guidance"):
+        guidance_value(spec)
 
 
 def test_guidance_list_mixes_numbers_and_schedules():
     assert guidance_list("1, 2,interval:2:0.2:0.8") == [1.0, 2.0, IntervalGuidance(2.0, 0.2, 0.8)]
+    assert guidance_value("2") == 2.0 and guidance_value("interval:2:0.2:0.8") == IntervalGuidance(2.0, 0.2, 0.8)
 
 
 @pytest.mark.parametrize(

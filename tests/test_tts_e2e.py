@@ -186,12 +186,12 @@ def test_evaluate_texts_file(run, tmp_path):
     texts.write_text("The little boat drifted slowly across the lake.\n\nWe ate warm bread by the fire.\n")
     out = tmp_path / "texts"
     main(["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", "text-only", "--texts", str(texts),
-          "--guidance", "1,2", "--nfe", "4", "--solver", "midpoint", "--out", str(out)])
+          "--guidance", "1,interval:2:0.2:0.8", "--nfe", "4", "--solver", "midpoint", "--out", str(out)])
     rows = json.loads((tmp_path / "texts.json").read_text())
-    assert [r["w"] for r in rows] == [1.0, 2.0]
+    assert [r["w"] for r in rows] == [1.0, "interval:2:0.2:0.8"]  # a schedule (gf.schedules) is a guidance too
     assert all(r["n"] == 2 and r["nfe"] == 4 and r["wer"] >= 0 for r in rows)
     assert all(r["floor"] is None for r in rows)  # no ground truth for new sentences
-    for w in ("w1", "w2"):
+    for w in ("w1", "winterval:2:0.2:0.8"):
         wavs = sorted((tmp_path / "texts_audio" / w).glob("*.wav"))
         assert [x.name for x in wavs] == ["0000.wav", "0001.wav"]
         said = [json.loads(x.with_suffix(".txt").read_text())["text"] for x in wavs]

@@ -154,7 +154,7 @@ def test_checkpoint_carries_the_metadata():
     assert other.tts_meta == m.tts_meta and other.vocab == m.vocab
 
 
-@pytest.mark.parametrize("guidance", [1.0, 2.5])
+@pytest.mark.parametrize("guidance", [1.0, 2.5, "interval:2.5:0.2:0.8"])
 def test_synthesis_lengths_prompts_and_nfe(guidance):
     m = module().eval()
     prompt = Prompt(mel=torch.randn(6, M), phone_ids=[2, 3], durations=[2, 4])

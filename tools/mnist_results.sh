@@ -59,15 +59,26 @@ case "${1:-sweep}" in
       --out results/mnist_schedules --resume
     ;;
   fid)
-    $GF evaluate --task image --ckpt "$(final fmot),$(final fmcs),$(final ddpm)@ddim,$(final ddpm_v)@ddim" \
-      --solver midpoint --guidance "${FID_GUIDANCE:-1,1.25,1.5}" --nfe 20 --num-samples 4500 --ref-num 4500 \
-      --metrics fid,fd,agreement --classifier "$CLF" --out results/mnist_fid4500 --resume
+    # one evaluate call per weight, so that --resume keeps each (checkpoint, w) cell on its own; sampled in
+    # FID_PRECISION (default bf16: the same domain FD as fp32 here, bench/README.md "The main job")
+    CK=""
+    for m in ${FID_METHODS:-fmot fmcs ddpm ddpm_v}; do
+      case $m in ddpm*) CK="$CK,$(final "$m")@ddim" ;; *) CK="$CK,$(final "$m")" ;; esac
+    done
+    for w in ${FID_GUIDANCE:-1 1.5}; do
+      $GF evaluate --task image --ckpt "${CK#,}" --solver midpoint --guidance "$w" --nfe 20 --num-samples 4500 \
+        --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
+        --out results/mnist_fid4500 --resume
+    done
     ;;
   fidnoise)
+    # FID's sampling noise: seeds 0-2 of the generated set at one headline cell (seed 0 is the headline row)
+    m=${FID_METHOD:-fmot}
+    case $m in ddpm*) sv=ddim ;; *) sv=midpoint ;; esac
     for seed in 0 1 2; do
-      $GF evaluate --task image --ckpt "$(final "${FID_METHOD:-fmot}")" --solver midpoint --guidance "${FID_W:-1.5}" \
-        --nfe 20 --num-samples 4500 --ref-num 4500 --metrics fid --seed "$seed" \
-        --out results/mnist_fid4500_seeds --resume
+      $GF evaluate --task image --ckpt "$(final "$m")" --solver "$sv" --guidance "${FID_W:-1}" --nfe 20 \
+        --num-samples 4500 --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --seed "$seed" \
+        --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid4500 --resume
     done
     ;;
   *) echo "usage: $0 curves|probe|crosscheck|sweep|schedules|fid|fidnoise" >&2; exit 2 ;;

@@ -35,9 +35,10 @@ import numpy as np
 import torch
 
 from gf.distributed import current, gather_ordered, split_indices
-from gf.parsing import float_list
+from gf.parsing import guidance_list, guidance_value
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint
+from gf.schedules import guidance_label
 from gf.solvers import FIXED_STEP_SOLVERS
 from gf.tasks import Task
 
@@ -208,11 +209,16 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ws = [r["w"] for r in rows]
+    # constant weights on a numeric axis; with a schedule (a string label) among them, one tick per row
+    labels = [r["w"] for r in rows]
+    numeric = all(isinstance(w, (int, float)) for w in labels)
+    ws = labels if numeric else list(range(len(rows)))
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot(ws, [r["sim_prompt"] for r in rows], "o-", label="generated vs its prompt")
     if all(r["sim_other"] is not None for r in rows):  # None: every scored utterance has the same voice
         ax.plot(ws, [r["sim_other"] for r in rows], "s--", label="generated vs another speaker's prompt")
+    if not numeric:
+        ax.set_xticks(ws, [str(w) for w in labels], rotation=20, fontsize=7)
     if rows and rows[0].get("sim_gt_prompt") is not None:
         ax.axhline(rows[0]["sim_gt_prompt"], color="k", lw=0.8, label="ground truth vs its prompt")
     if rows and rows[0].get("sim_gt_other") is not None:
@@ -234,8 +240,9 @@ class TTSTask(Task):
         parser.add_argument("--ckpt", required=True, help="checkpoint of gf fit (a file, or a run / checkpoints dir)")
         parser.add_argument("--mode", default="continuation", help="continuation, text-only, or both comma-separated")
         parser.add_argument("--prompt-seconds", type=float, default=3.0, help="continuation prompt length (default 3)")
-        parser.add_argument("--guidance", type=float_list, default=[1.0, 1.4, 1.8, 2.2, 2.6, 3.0],
-                            help="guidance weights w (w = 1: unguided)")
+        parser.add_argument("--guidance", type=guidance_list, default=[1.0, 1.4, 1.8, 2.2, 2.6, 3.0],
+                            help="comma-separated guidance weights w (w = 1: unguided) and/or schedules such as "
+                                 "interval:2.0:0.2:0.8 (gf.schedules)")
         parser.add_argument("--nfe", type=int, default=32, help="function evaluations per synthesis (default 32)")
         parser.add_argument("--solver", default="midpoint", help="fixed-step solver (default midpoint)")
         parser.add_argument("--manifest", default=None, help="manifest to take the test utterances from "
@@ -357,6 +364,8 @@ class TTSTask(Task):
         rows: list[dict] = []
         starts = list(range(0, len(items), args.batch_size))
         for w in args.guidance:
+            label = guidance_label(w)  # a number, or a schedule's spec string
+            tag = label if isinstance(label, str) else f"{label:g}"  # folder and panel names: w1, w2.5, winterval:...
             local = []
             for b in split_indices(len(starts), ctx):
                 start = starts[b]
@@ -397,15 +406,15 @@ class TTSTask(Task):
             sims_o = [u["sim_o"] for u in done if u["sim_o"] is not None]
             for it, u in zip(items, done):
                 tp = u["tp"]
-                _save_wav(out.parent / f"{out.name}_audio" / f"w{w:g}" / f"{it.index:04d}.wav", u["wav"], sr,
+                _save_wav(out.parent / f"{out.name}_audio" / f"w{tag}" / f"{it.index:04d}.wav", u["wav"], sr,
                           {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
-                           "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": w, "nfe": nfe,
+                           "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": label, "nfe": nfe,
                            "note": "the wav holds the prompt and the continuation; ASR scored the audio "
                                    "after scored_from_seconds against 'text'"})
                 if u["mel"] is not None:
-                    panels.append((f"w={w:g} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
+                    panels.append((f"w={tag} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
             row = {
-                "mode": mode, "w": w, "wer": word_error_rate(refs, hyps), "floor": floor, "floor_raw": floor_raw,
+                "mode": mode, "w": label, "wer": word_error_rate(refs, hyps), "floor": floor, "floor_raw": floor_raw,
                 "n": len(items), "words": sum(len(r.split()) for r in refs), "nfe": nfe, "solver": args.solver,
                 "steps": steps, "rtf": synth_s / max(audio_s, 1e-9), "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
                 "sim_prompt": float(np.mean(sims_p)) if sims_p else None,
@@ -435,7 +444,9 @@ class TTSTask(Task):
         parser.add_argument("--text", required=True, help="what to say")
         parser.add_argument("--prompt", default=None, help="a wav of the voice to continue (zero-shot)")
         parser.add_argument("--prompt-text", default=None, help="the prompt's transcript (needed with --prompt)")
-        parser.add_argument("--guidance", type=float, default=None, help="w (default: the module's sample_guidance)")
+        parser.add_argument("--guidance", type=guidance_value, default=None,
+                            help="w (1: unguided) or a schedule such as interval:2.0:0.2:0.8 (gf.schedules); "
+                                 "default: the module's sample_guidance")
         parser.add_argument("--nfe", type=int, default=32)
         parser.add_argument("--solver", default="midpoint")
         parser.add_argument("--vocoder", default="griffinlim")
@@ -477,7 +488,8 @@ class TTSTask(Task):
         mel = module.denormalize(res.mels[0].float().cpu())
         wav = vocoder(mel)[res.prompt_frames[0] * fe.hop_length:]
         out = Path(args.out)
-        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": args.guidance, "nfe": res.nfe})
+        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": None if args.guidance is None else guidance_label(args.guidance),
+                                               "nfe": res.nfe})
         _plot_mels(out.with_suffix(".png"), [(args.text[:80], mel.numpy())])
         summary = {"wav": str(out), "seconds": round(len(wav) / fe.sample_rate, 3), "nfe": res.nfe,
                    "synthesis_s": round(synth, 3), "checkpoint": str(ckpt)}
