@@ -234,3 +234,18 @@ def test_generate_splits_across_ranks_and_gathers(tmp_path):
     assert got["samples"].shape == (2, 10, 1, 16, 16) and got["nfe"] == [2, 2]
     assert torch.equal(got["cond"], torch.arange(10))
     assert torch.isfinite(got["samples"]).all()  # every slot (initialised to NaN) was filled by some rank
+
+
+def test_plots_use_each_cells_lowest_seed(tmp_path):
+    from tasks.image.evaluate import lowest_seed, plot_sweep
+
+    def row(w, seed, fid, ckpt="a.ckpt"):
+        return {"method": "FM-OT", "solver": "midpoint", "steps": 10, "nfe": 20, "guidance": w, "seed": seed,
+                "checkpoint": ckpt, "precision": "bf16", "fid": fid}
+
+    rows = [row(1.0, 0, 5.0), row(1.0, 1, 4.0), row(1.0, 2, 6.0), row(1.5, 0, 3.0), row(1.0, 1, 7.0, "b.ckpt")]
+    kept = lowest_seed(rows)
+    # seeds 1 and 2 of (a, w = 1) are the spread of seed 0's cell; b's only row (seed 1) is its cell's lowest
+    assert [(r["checkpoint"], r["guidance"], r["seed"]) for r in kept] == [("a.ckpt", 1.0, 0), ("a.ckpt", 1.5, 0),
+                                                                           ("b.ckpt", 1.0, 1)]
+    assert all(p.stat().st_size > 0 for p in plot_sweep(rows, tmp_path / "sweep", "fid"))

@@ -29,7 +29,12 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "tts" / "espeak_cpu.yaml"
 TOOL = ROOT / "tools" / "make_tts_corpus.py"
 SR = 16000
-GUIDANCE = [1.0, 2.0]
+GUIDANCE = [1.0, 2.0, "interval:2:0.2:0.8"]  # a schedule (gf.schedules) too: its rows keep the spec
+
+
+def _tag(w) -> str:
+    """The audio folder's name for a weight: w1, w2, winterval_2_0.2_0.8."""
+    return w.replace(":", "_") if isinstance(w, str) else f"{w:g}"
 MODES = ("continuation", "text-only")
 N_EVAL = 3
 
@@ -79,7 +84,7 @@ def run(corpus, tmp_path_factory):
 def evaluated(run, tmp_path_factory):
     res = tmp_path_factory.mktemp("tts_eval") / "res"
     main(["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", ",".join(MODES),
-          "--guidance", ",".join(f"{w:g}" for w in GUIDANCE), "--nfe", "4", "--solver", "midpoint",
+          "--guidance", ",".join(str(w) for w in GUIDANCE), "--nfe", "4", "--solver", "midpoint",
           "--num-utterances", str(N_EVAL), "--out", str(res)])
     return res
 
@@ -136,7 +141,7 @@ def test_evaluate_tables(evaluated, mode):
         csv_rows = list(csv.DictReader(f))
     assert len(rows) == len(csv_rows) == len(GUIDANCE)
     assert [r["w"] for r in rows] == GUIDANCE
-    assert [float(r["w"]) for r in csv_rows] == GUIDANCE
+    assert [r["w"] for r in csv_rows] == [str(w) for w in GUIDANCE]
     for r, c in zip(rows, csv_rows):
         assert r["mode"] == mode == c["mode"]
         assert r["wer"] >= 0 and math.isfinite(r["wer"])
@@ -161,7 +166,7 @@ def test_evaluate_audio_and_plots(evaluated, mode):
     p = _prefix(evaluated, mode)
     rows = _rows(evaluated, mode)
     for w in GUIDANCE:
-        wavs = sorted((p.parent / f"{p.name}_audio" / f"w{w:g}").glob("*.wav"))
+        wavs = sorted((p.parent / f"{p.name}_audio" / f"w{_tag(w)}").glob("*.wav"))
         assert len(wavs) == rows[0]["n"]
         assert {x.name for x in wavs} <= {f"{i:04d}.wav" for i in range(N_EVAL)}
         if mode == "text-only":
@@ -191,7 +196,7 @@ def test_evaluate_texts_file(run, tmp_path):
     assert [r["w"] for r in rows] == [1.0, "interval:2:0.2:0.8"]  # a schedule (gf.schedules) is a guidance too
     assert all(r["n"] == 2 and r["nfe"] == 4 and r["wer"] >= 0 for r in rows)
     assert all(r["floor"] is None for r in rows)  # no ground truth for new sentences
-    for w in ("w1", "winterval:2:0.2:0.8"):
+    for w in ("w1", "winterval_2_0.2_0.8"):
         wavs = sorted((tmp_path / "texts_audio" / w).glob("*.wav"))
         assert [x.name for x in wavs] == ["0000.wav", "0001.wav"]
         said = [json.loads(x.with_suffix(".txt").read_text())["text"] for x in wavs]

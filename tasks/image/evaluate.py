@@ -153,6 +153,8 @@ class ImageTask(Task):
             write_table(rows, args.out)
             plot_sweep(rows, args.out, metric="fid" if "fid" in metrics else ("fd" if "fd" in metrics else "agreement"))
             cols = ["method", "solver", "steps", "nfe", "guidance"] + [m for m in METRICS if m in metrics]
+            if len({r["seed"] for r in rows}) > 1:
+                cols.insert(5, "seed")
             print(format_table(rows, cols))
         return rows
 
@@ -228,14 +230,27 @@ class ImageTask(Task):
                 self._checkpoint_table(args)
 
 
+def lowest_seed(rows: list[dict]) -> list[dict]:
+    """The rows of each cell's lowest seed: more seeds of a cell (FID's sampling noise) are for its spread, not
+    extra points of a curve or a better 'best over w'."""
+    first: dict[tuple, int] = {}
+    for r in rows:
+        cell = (r["checkpoint"], r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32"))
+        first[cell] = min(first.get(cell, r["seed"]), r["seed"])
+    return [r for r in rows
+            if r["seed"] == first[(r["checkpoint"], r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32"))]]
+
+
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
-    """``{out}_{metric}_vs_w.png`` (a panel per method, a line per NFE) and ``{out}_pareto.png``."""
+    """``{out}_{metric}_vs_w.png`` (a panel per method, a line per NFE) and ``{out}_pareto.png``, from each
+    cell's lowest seed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out = Path(out)
+    rows = lowest_seed(rows)
     keys = sorted({(r["method"], r["solver"]) for r in rows})
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
     for ax, (method, solver) in zip(axes[0], keys):

@@ -61,8 +61,8 @@ class InceptionFeatures(nn.Module):
         x = to_three_channels(x.float())
         u = torch.round((x.clamp(-1, 1) + 1) * 127.5)  # uint8 levels, as images are stored
         u = F.interpolate(u, size=(299, 299), mode="bilinear", align_corners=False)
-        # channels-last runs oneDNN's convolutions and pools about 1.3x faster on CPU with the same features
-        # (relative difference ~1e-6; bench/inception_speed.py)
+        # channels-last runs oneDNN's convolutions and pools faster on CPU (1.2x at batch 20 on 1 thread here) with
+        # the same features (relative difference ~1e-6; bench/inception_speed.py)
         u = u.contiguous(memory_format=torch.channels_last)
         feats = self.model((u - 128.0) / 128.0)  # TF Inception input range [-1, 0.9921875]
         return feats.flatten(1) if feats.ndim == 2 else feats.mean(dim=tuple(range(2, feats.ndim)))

@@ -365,7 +365,8 @@ class TTSTask(Task):
         starts = list(range(0, len(items), args.batch_size))
         for w in args.guidance:
             label = guidance_label(w)  # a number, or a schedule's spec string
-            tag = label if isinstance(label, str) else f"{label:g}"  # folder and panel names: w1, w2.5, winterval:...
+            # folder and panel names: w1, w2.5, winterval_2_0.2_0.8 (no ':' in paths; the rows keep the spec)
+            tag = label.replace(":", "_") if isinstance(label, str) else f"{label:g}"
             local = []
             for b in split_indices(len(starts), ctx):
                 start = starts[b]
@@ -488,8 +489,9 @@ class TTSTask(Task):
         mel = module.denormalize(res.mels[0].float().cpu())
         wav = vocoder(mel)[res.prompt_frames[0] * fe.hop_length:]
         out = Path(args.out)
-        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": None if args.guidance is None else guidance_label(args.guidance),
-                                               "nfe": res.nfe})
+        w = args.guidance if args.guidance is not None else module.sample_guidance
+        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": guidance_label(w),
+                                             "nfe": res.nfe})
         _plot_mels(out.with_suffix(".png"), [(args.text[:80], mel.numpy())])
         summary = {"wav": str(out), "seconds": round(len(wav) / fe.sample_rate, 3), "nfe": res.nfe,
                    "synthesis_s": round(synth, 3), "checkpoint": str(ckpt)}

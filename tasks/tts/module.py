@@ -34,6 +34,7 @@ from datamodules.audio import MelFrontend
 from datamodules.mel import PhoneVocab
 from gf.module import GuidedFlowModule
 from gf.paths import Scheduler
+from gf.schedules import GuidanceSchedule, weight_at
 from tasks.tts.duration import DurationPredictor
 
 __all__ = ["Prompt", "SynthesisOutput", "TTSFlowModule", "draw_frame_spans"]
@@ -248,7 +249,12 @@ class TTSFlowModule(GuidedFlowModule):
 
     # --- synthesis ------------------------------------------------------------------------------------------------
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance) -> Tensor:
-        """The guided field; at ``w = 0`` the null forward keeps the padding mask (``net(t, x, None)`` would not)."""
+        """The guided field; at ``w = 0`` the null forward keeps the padding mask (``net(t, x, None)`` would not).
+
+        A schedule is read at ``t`` first (:func:`gf.schedules.weight_at`), so ``w(t) = 0`` keeps the mask too.
+        """
+        if isinstance(guidance, GuidanceSchedule):
+            guidance = weight_at(guidance, t)
         if isinstance(cond, dict) and isinstance(guidance, (int, float)) and float(guidance) == 0.0:
             null = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
             return self.net(t, x, cond, null_mask=null)
