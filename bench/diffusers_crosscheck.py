@@ -45,7 +45,8 @@ def config_values(path: Path) -> dict:
         "p_uncond": init["p_uncond"],
         "batch_size": cfg["data"]["init_args"]["batch_size"],
         "ema_decay": ema["decay"],
-        "ema_start": ema.get("update_starting_at_step") or 0,
+        # the optimizer step (1-based) whose weights start the EMA: Lightning's update_starting_at_step is 0-based
+        "ema_start": 0 if ema.get("update_starting_at_step") is None else ema["update_starting_at_step"] + 1,
         "seed": cfg.get("seed_everything", 0),
     }
 

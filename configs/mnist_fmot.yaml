@@ -29,7 +29,9 @@ trainer:
         decay: 0.998
         # The same EMA for every method (FM-OT, FM-CS, DDPM): averaging starts at step 500, from the weights
         # of that step, so early checkpoints are not biased towards the zero-initialised output layers.
-        update_starting_at_step: 500
+        # Lightning counts this step from 0: 499 is the 500th optimizer step, so the step-500 checkpoint and
+        # validation already hold the EMA (with 500 they held the untrained initial copy).
+        update_starting_at_step: 499
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: ${....default_root_dir}/checkpoints

@@ -38,7 +38,7 @@ trainer:
     - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
       init_args:
         decay: 0.999
-        update_starting_at_step: 500
+        update_starting_at_step: 499  # zero-based in Lightning: the EMA starts at optimizer step 500
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: ${....default_root_dir}/checkpoints

@@ -37,7 +37,7 @@ trainer:
     - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
       init_args:
         decay: 0.9999
-        update_starting_at_step: 5000
+        update_starting_at_step: 4999  # zero-based in Lightning: the EMA starts at optimizer step 5000
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: ${....default_root_dir}/checkpoints
