@@ -9,6 +9,7 @@
 #   bash tools/mnist_results.sh sweep      # domain FD + agreement, w in {1,1.5,2,3} x NFE in {10,20,50}
 #   bash tools/mnist_results.sh schedules  # constant vs interval guidance at NFE 10 and 20
 #   bash tools/mnist_results.sh fid        # headline Inception FID: 4,500 samples vs the 4,500 training digits
+#   bash tools/mnist_results.sh fidsweep   # sweep-sized FID (1,000 samples vs the 4,500 digits) over w
 #   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell)
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
 # the cells already computed (delete the .json to recompute). Outputs go to results/.
@@ -71,6 +72,18 @@ case "${1:-sweep}" in
         --out results/mnist_fid4500 --resume
     done
     ;;
+  fidsweep)
+    # the sweep-sized FID (1,000 samples, labelled so in every row) over w, to pick each method's best w
+    CK=""
+    for m in ${FID_METHODS:-fmot fmcs ddpm ddpm_v}; do
+      case $m in ddpm*) CK="$CK,$(final "$m")@ddim" ;; *) CK="$CK,$(final "$m")" ;; esac
+    done
+    for w in ${FID_GUIDANCE:-1 1.5 2}; do
+      $GF evaluate --task image --ckpt "${CK#,}" --solver midpoint --guidance "$w" --nfe 20 --num-samples 1000 \
+        --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
+        --out results/mnist_fid1000 --resume
+    done
+    ;;
   fidnoise)
     # FID's sampling noise: seeds 0-2 of the generated set at one headline cell (seed 0 is the headline row)
     m=${FID_METHOD:-fmot}
@@ -81,5 +94,5 @@ case "${1:-sweep}" in
         --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid4500 --resume
     done
     ;;
-  *) echo "usage: $0 curves|probe|crosscheck|sweep|schedules|fid|fidnoise" >&2; exit 2 ;;
+  *) echo "usage: $0 curves|probe|crosscheck|sweep|schedules|fid|fidsweep|fidnoise" >&2; exit 2 ;;
 esac
