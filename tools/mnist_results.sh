@@ -22,6 +22,13 @@ RUNS=${RUNS:-runs}
 CLF=results/classifiers/mnist5k_cnn.pt
 [ -f "$CLF" ] || $PY tools/train_classifier.py --data mnist --out "$CLF"
 final() { echo "$RUNS/mnist_$1/checkpoints/${CKPT:-last.ckpt}"; }
+method_ckpts() {  # the final checkpoints of FID_METHODS, comma-separated; DDPM runs sample with DDIM
+  local out="" m
+  for m in ${FID_METHODS:-fmot fmcs ddpm ddpm_v}; do
+    case $m in ddpm*) out="$out,$(final "$m")@ddim" ;; *) out="$out,$(final "$m")" ;; esac
+  done
+  echo "${out#,}"
+}
 steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default 1000 1500 2000), comma-separated
   local run=$1 out="" s f
   for s in ${STEPS:-1000 1500 2000}; do
@@ -62,24 +69,18 @@ case "${1:-sweep}" in
   fid)
     # one evaluate call per weight, so that --resume keeps each (checkpoint, w) cell on its own; sampled in
     # FID_PRECISION (default bf16: the same domain FD as fp32 here, bench/README.md "The main job")
-    CK=""
-    for m in ${FID_METHODS:-fmot fmcs ddpm ddpm_v}; do
-      case $m in ddpm*) CK="$CK,$(final "$m")@ddim" ;; *) CK="$CK,$(final "$m")" ;; esac
-    done
+    CK=$(method_ckpts)
     for w in ${FID_GUIDANCE:-1 1.5}; do
-      $GF evaluate --task image --ckpt "${CK#,}" --solver midpoint --guidance "$w" --nfe 20 --num-samples 4500 \
+      $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance "$w" --nfe 20 --num-samples 4500 \
         --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
         --out results/mnist_fid4500 --resume
     done
     ;;
   fidsweep)
     # the sweep-sized FID (1,000 samples, labelled so in every row) over w, to pick each method's best w
-    CK=""
-    for m in ${FID_METHODS:-fmot fmcs ddpm ddpm_v}; do
-      case $m in ddpm*) CK="$CK,$(final "$m")@ddim" ;; *) CK="$CK,$(final "$m")" ;; esac
-    done
+    CK=$(method_ckpts)
     for w in ${FID_GUIDANCE:-1 1.5 2}; do
-      $GF evaluate --task image --ckpt "${CK#,}" --solver midpoint --guidance "$w" --nfe 20 --num-samples 1000 \
+      $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance "$w" --nfe 20 --num-samples 1000 \
         --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
         --out results/mnist_fid1000 --resume
     done

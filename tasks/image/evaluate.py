@@ -233,12 +233,13 @@ class ImageTask(Task):
 def lowest_seed(rows: list[dict]) -> list[dict]:
     """The rows of each cell's lowest seed: more seeds of a cell (FID's sampling noise) are for its spread, not
     extra points of a curve or a better 'best over w'."""
+    def cell(r: dict) -> tuple:
+        return r["checkpoint"], r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32")
+
     first: dict[tuple, int] = {}
     for r in rows:
-        cell = (r["checkpoint"], r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32"))
-        first[cell] = min(first.get(cell, r["seed"]), r["seed"])
-    return [r for r in rows
-            if r["seed"] == first[(r["checkpoint"], r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32"))]]
+        first[cell(r)] = min(first.get(cell(r), r["seed"]), r["seed"])
+    return [r for r in rows if r["seed"] == first[cell(r)]]
 
 
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
