@@ -255,6 +255,9 @@ class GuidedFlowModule(LightningModule):
         self.skipping_step = False  # this training step's loss was non-finite and the step is skipped
         self._drop_update = False  # DDP skip: the optimizer step must discard the gradients
         self._rng_seed_loaded: int | None = None
+        # the optimizer step a loaded checkpoint was saved at (``checkpoint["global_step"]``; None if not loaded):
+        # evaluation tables record it, since a path such as last.ckpt names different weights as training goes on
+        self.checkpoint_step: int | None = None
 
     # --- hyper-parameters: enough to rebuild the module from a checkpoint alone -------------------------------
 
@@ -522,6 +525,8 @@ class GuidedFlowModule(LightningModule):
         state = checkpoint.get("gf_train_state") or {}
         self.nonfinite_skipped = int(state.get("nonfinite_skipped", 0))
         self._rng_seed_loaded = state.get("rng_seed")
+        step = checkpoint.get("global_step")
+        self.checkpoint_step = int(step) if step is not None else None
 
     # --- sampling ----------------------------------------------------------------------------------------------
 

@@ -176,6 +176,15 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
     old = {(r["checkpoint"], r["solver"], r["steps"], r["guidance"]): r["fd"] for r in rows}
     assert all(old[(r["checkpoint"], r["solver"], r["steps"], r["guidance"])] == r["fd"] for r in again
                if (r["checkpoint"], r["solver"], r["steps"], r["guidance"]) in old)
+    assert {r["step"] for r in again} == {30}  # the checkpoint's global_step (max_steps of TINY_CONFIG)
+    # a run that trained on behind the same path (last.ckpt) holds new weights: rows of another step are not reused
+    table = out.with_name("eval.json")
+    table.write_text(json.dumps([dict(r, step=20, fd=-1.0) for r in again if r["method"] == "FM-OT"]))
+    gf("evaluate", "--task", "image", "--ckpt", ckpts[0], "--guidance", "1", "--nfe", "2", "--solver", "midpoint",
+       "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf, "--ref-num", 100,
+       "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
+    fresh = [r for r in json.loads(table.read_text()) if r["step"] == 30]
+    assert len(fresh) == 1 and fresh[0]["fd"] >= 0 and fresh[0]["nfe"] == 2 and fresh[0]["guidance"] == 1.0
 
 
 def test_evaluate_rejects_bad_metric(tmp_path):

@@ -97,6 +97,12 @@ def test_fit_then_evaluate(method, data, tmp_path):
     # --resume skips every cell already written
     proc = gf(*args, "--resume", cwd=tmp_path)
     assert len(json.loads((tmp_path / "eval.json").read_text())) == len(rows)
+    # ... of the same weights: a row of another training step behind the same path is not reused
+    assert {r["step"] for r in rows} == {6}
+    (tmp_path / "eval.json").write_text(json.dumps([dict(r, step=3) if i == 0 else r for i, r in enumerate(rows)]))
+    gf(*args, "--resume", cwd=tmp_path)
+    again = json.loads((tmp_path / "eval.json").read_text())
+    assert len(again) == len(rows) + 1 and sum(r["step"] == 6 for r in again) == len(rows)
 
 
 def test_evaluate_errors(data, tmp_path):

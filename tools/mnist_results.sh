@@ -10,6 +10,7 @@
 #   bash tools/mnist_results.sh schedules  # constant vs interval guidance at NFE 10 and 20
 #   bash tools/mnist_results.sh fid        # headline Inception FID: 4,500 samples vs the 4,500 training digits
 #   bash tools/mnist_results.sh fidsweep   # sweep-sized FID (1,000 samples vs the 4,500 digits) over w
+#   bash tools/mnist_results.sh fidschedules # that FID for constant vs interval guidance at NFE 10 and 20
 #   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell)
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
 # the cells already computed (delete the .json to recompute). Outputs go to results/.
@@ -21,17 +22,25 @@ PY=.venv/bin/python
 RUNS=${RUNS:-runs}
 CLF=results/classifiers/mnist5k_cnn.pt
 [ -f "$CLF" ] || $PY tools/train_classifier.py --data mnist --out "$CLF"
-final() { echo "$RUNS/mnist_$1/checkpoints/${CKPT:-last.ckpt}"; }
-method_ckpts() {  # the final checkpoints of FID_METHODS, comma-separated; DDPM runs sample with DDIM
+at_step() {  # the step=N checkpoint of a run (not last.ckpt: a run trained on past N moves last.ckpt with it)
+  local f
+  f=$(ls "$RUNS/mnist_$1/checkpoints/"*"-step=$2.ckpt" 2>/dev/null | head -n 1 || true)
+  [ -n "$f" ] || { echo "mnist_results.sh: no step=$2 checkpoint in $RUNS/mnist_$1/checkpoints (train it first)" >&2; exit 1; }
+  echo "$f"
+}
+# the sweep, schedule and FID tables use each run's checkpoint at STEP (default 2000, the equal budget of the
+# README's tables); the curves take every 1,000 steps that exist
+final() { at_step "$1" "${STEP:-2000}"; }
+method_ckpts() {  # the STEP checkpoints of FID_METHODS, comma-separated; DDPM runs sample with DDIM
   local out="" m
   for m in ${FID_METHODS:-fmot fmcs ddpm ddpm_v}; do
     case $m in ddpm*) out="$out,$(final "$m")@ddim" ;; *) out="$out,$(final "$m")" ;; esac
   done
   echo "${out#,}"
 }
-steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default 1000 1500 2000), comma-separated
+steps_ckpts() {  # the step=N checkpoints of a run at STEPS (default every 1,000 to 10,000) that exist, comma-separated
   local run=$1 out="" s f
-  for s in ${STEPS:-1000 1500 2000}; do
+  for s in ${STEPS:-$(seq -s " " 1000 1000 10000)}; do
     f=$(ls "$RUNS/mnist_$run/checkpoints/"*"-step=$s.ckpt" 2>/dev/null | head -n 1 || true)
     [ -n "$f" ] && out="$out,$f$2"
   done
@@ -85,6 +94,16 @@ case "${1:-sweep}" in
         --out results/mnist_fid1000 --resume
     done
     ;;
+  fidschedules)
+    # Inception FID of constant vs interval guidance at NFE 10 and 20 (1,000 samples vs the 4,500 digits, in the
+    # sweep table): one call per weight, so the cells fidsweep already made are kept
+    CK=$(FID_METHODS=${FID_METHODS:-fmot} method_ckpts)
+    for w in ${SCHEDULES:-1 1.5 2 interval:2:0.2:0.8 interval:3:0.2:0.8}; do
+      $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance "$w" --nfe 10,20 --num-samples 1000 \
+        --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
+        --out results/mnist_fid1000 --resume
+    done
+    ;;
   fidnoise)
     # FID's sampling noise: seeds 0-2 of the generated set at one headline cell (seed 0 is the headline row)
     m=${FID_METHOD:-fmot}
@@ -95,5 +114,5 @@ case "${1:-sweep}" in
         --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid4500 --resume
     done
     ;;
-  *) echo "usage: $0 curves|probe|crosscheck|sweep|schedules|fid|fidsweep|fidnoise" >&2; exit 2 ;;
+  *) echo "usage: $0 curves|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise" >&2; exit 2 ;;
 esac

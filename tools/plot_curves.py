@@ -1,7 +1,7 @@
 """Learning curves from a ``gf evaluate --task image`` table over checkpoints of several training steps.
 
-Reads ``{rows}.json`` (rows with ``checkpoint`` paths such as ``.../epoch=7-step=500.ckpt``), takes the
-training step from the file name, and plots ``metric`` vs step, one line per method x solver x guidance.
+Reads ``{rows}.json``, takes each row's training step from its ``step`` (the checkpoint's ``global_step``, which
+``gf evaluate`` records) or else from a checkpoint name such as ``.../epoch=7-step=500.ckpt``, and plots ``metric`` vs step, one line per method x solver x guidance.
 Writes the PNG and prints the table it plotted (method, step, guidance, metric).
 
     python tools/plot_curves.py --rows results/mnist_curves.json --metric fd --out results/mnist_curves.png
@@ -16,10 +16,14 @@ import sys
 from pathlib import Path
 
 
-def step_of(checkpoint: str) -> int:
+def step_of(row: dict) -> int:
+    if row.get("step") is not None:
+        return int(row["step"])
+    checkpoint = str(row.get("checkpoint"))
     m = re.search(r"step=(\d+)", Path(checkpoint).name)
     if m is None:
-        raise ValueError(f"cannot read the training step from checkpoint name {checkpoint!r} (expected 'step=N')")
+        raise ValueError(f"cannot read the training step of checkpoint {checkpoint!r}: the row has no 'step' and "
+                         "the name has no 'step=N'")
     return int(m.group(1))
 
 
@@ -29,7 +33,7 @@ def curves(rows: list[dict], metric: str) -> dict[tuple, list[tuple[int, float]]
         if metric not in r:
             raise KeyError(f"row for {r.get('checkpoint')} has no {metric!r}; columns: {sorted(r)}")
         key = (r["method"], r["solver"], r["nfe"], r["guidance"])
-        out.setdefault(key, []).append((step_of(r["checkpoint"]), float(r[metric])))
+        out.setdefault(key, []).append((step_of(r), float(r[metric])))
     return {k: sorted(v) for k, v in sorted(out.items(), key=lambda kv: tuple(map(str, kv[0])))}
 
 

@@ -169,12 +169,14 @@ class ImageTask(Task):
 
     @staticmethod
     def _key(row: dict) -> tuple:
-        return (row["checkpoint"], row["solver"], row["steps"], row["guidance"], row["num_samples"], row["seed"],
-                row.get("precision", "32"))
+        # the checkpoint's training step is part of the cell: last.ckpt of a run that trained on is new weights
+        return (row["checkpoint"], row.get("step"), row["solver"], row["steps"], row["guidance"], row["num_samples"],
+                row["seed"], row.get("precision", "32"))
 
-    def _cached(self, ckpt, solver, steps, guidance, n, seed, precision, metrics) -> list[dict] | None:
+    def _cached(self, ckpt, step, solver, steps, guidance, n, seed, precision, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
-        found = [self.done.get((str(ckpt), solver, steps, guidance_label(w), n, seed, precision)) for w in guidance]
+        found = [self.done.get((str(ckpt), step, solver, steps, guidance_label(w), n, seed, precision))
+                 for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
         return None
@@ -199,8 +201,8 @@ class ImageTask(Task):
             budgets = budgets_of(solver, args)
             for steps in budgets:
                 self._cell += 1
-                cached = self._cached(ckpt, solver, steps, args.guidance, int(labels.numel()), args.seed,
-                                      module.sample_precision, metrics)
+                cached = self._cached(ckpt, module.checkpoint_step, solver, steps, args.guidance,
+                                      int(labels.numel()), args.seed, module.sample_precision, metrics)
                 if cached is not None:
                     rows += cached
                     continue
@@ -211,6 +213,7 @@ class ImageTask(Task):
                 for i, w in enumerate(res.guidance):
                     row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
                            "num_samples": int(labels.numel()), "seed": args.seed, "checkpoint": str(ckpt),
+                           "step": module.checkpoint_step,
                            "precision": module.sample_precision,
                            "reference": f"{dataset}[:{real.shape[0]}]"}
                     if isinstance(module, DiffusionModule):

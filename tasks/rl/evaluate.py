@@ -168,7 +168,7 @@ def _cells(args, is_diffusion: bool, module_scheduler=None):
 
 
 def _key(row: dict) -> tuple:
-    return tuple(str(row.get(k)) for k in ("checkpoint", "env", "episodes", "seed", "rtg", "guidance", "solver",
+    return tuple(str(row.get(k)) for k in ("checkpoint", "step", "env", "episodes", "seed", "rtg", "guidance", "solver",
                                              "steps", "noise_std", "temperature", "replan_every", "warm_start",
                                              "max_episode_steps", "ref_scores", "clip_x1", "envs")  # prediction: by ckpt
                  ) + (str(row.get("precision", "32")),)  # rows from before --precision were fp32
@@ -254,7 +254,7 @@ class RLTask(Task):
         done = broadcast_from_rank0({_key(r) for r in rows}, ctx)  # every rank skips the same cells
         for s in _cells(args, is_diff, module.scheduler):
             row = {
-                "checkpoint": str(ckpt), "method": "diffusion" if is_diff else "flow", "env": env_id,
+                "checkpoint": str(ckpt), "step": module.checkpoint_step, "method": "diffusion" if is_diff else "flow", "env": env_id,
                 "episodes": args.episodes, "seed": args.seed, "rtg": s.rtg, "guidance": guidance_label(s.guidance),
                 "solver": s.solver, "steps": s.steps, "noise_std": s.noise_std, "temperature": s.temperature,
                 "replan_every": s.replan_every, "warm_start": s.warm_start,

@@ -1,0 +1,40 @@
+"""tools/plot_curves.py: the training step of a row, and a curves plot from a small table."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "plot_curves.py"
+_spec = importlib.util.spec_from_file_location("plot_curves", TOOL)
+pc = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(pc)
+
+
+@pytest.mark.parametrize("row, step", [
+    ({"checkpoint": "runs/x/checkpoints/last.ckpt", "step": 6000}, 6000),  # recorded by gf evaluate
+    ({"checkpoint": "runs/x/checkpoints/epoch=7-step=500.ckpt"}, 500),  # older rows: from the file name
+    ({"checkpoint": "runs/x/checkpoints/epoch=7-step=500.ckpt", "step": 1000}, 1000),  # the recorded step wins
+])
+def test_step_of(row, step):
+    assert pc.step_of(row) == step
+
+
+def test_step_of_names_the_checkpoint_when_unknown():
+    with pytest.raises(ValueError, match="last.ckpt.*no 'step'"):
+        pc.step_of({"checkpoint": "runs/x/checkpoints/last.ckpt"})
+
+
+def test_curves_plot_from_rows(tmp_path, capsys):
+    rows = [{"method": m, "solver": "midpoint", "nfe": 20, "guidance": w, "checkpoint": "last.ckpt", "step": s,
+             "fd": fd, "agreement": 0.9, "num_samples": 500, "reference": "mnist5k-train[:1000]"}
+            for m, fd0 in (("FM-OT", 10.0), ("DDPM", 30.0)) for w in (1.0, 2.0)
+            for s, fd in ((2000, fd0 * 1.5), (1000, fd0 * 2))]
+    (tmp_path / "rows.json").write_text(json.dumps(rows))
+    curves = pc.curves(rows, "fd")
+    assert curves[("FM-OT", "midpoint", 20, 1.0)] == [(1000, 20.0), (2000, 15.0)]  # sorted by step
+    out = pc.main(["--rows", str(tmp_path / "rows.json"), "--metric", "fd", "agreement", "--log",
+                   "--out", str(tmp_path / "c.png")])
+    assert out.is_file() and out.stat().st_size > 0
+    assert "fd\tDDPM\tmidpoint\tnfe=20\tw=2.0\tstep=2000\t45" in capsys.readouterr().out
