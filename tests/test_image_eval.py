@@ -185,6 +185,14 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
        "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
     fresh = [r for r in json.loads(table.read_text()) if r["step"] == 30]
     assert len(fresh) == 1 and fresh[0]["fd"] >= 0 and fresh[0]["nfe"] == 2 and fresh[0]["guidance"] == 1.0
+    # --ddim-eps picks the DDIM convention of a diffusion checkpoint, and a cell of the other convention is new
+    dd = ckpts[1].split("@")[0]
+    for conv in ("from_x1", "raw", "from_x1"):
+        gf("evaluate", "--task", "image", "--ckpt", dd, "--guidance", "2", "--nfe", "2", "--solver", "ddim",
+           "--ddim-eps", conv, "--num-samples", 20, "--metrics", "agreement", "--classifier", clf, "--ref-num", 100,
+           "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
+    ddim = [r for r in json.loads(table.read_text()) if r["solver"] == "ddim"]
+    assert sorted(r["ddim_eps"] for r in ddim) == ["from_x1", "raw"] and all(r["guidance"] == 2.0 for r in ddim)
 
 
 def test_evaluate_rejects_bad_metric(tmp_path):

@@ -114,6 +114,10 @@ class ImageTask(Task):
         parser.add_argument("--seed", type=int, default=0)
         parser.add_argument("--batch-size", type=int, default=250)
         parser.add_argument("--device", default=None)
+        parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
+                            help="diffusion checkpoints: the noise a ddim step keeps after clipping x1_hat (raw: the "
+                                 "net's, as diffusers; from_x1: re-derived from the clipped x1_hat, as ADM; default: "
+                                 "the checkpoint's ddim_eps)")
         add_precision_argument(parser)
         parser.add_argument("--out", default="results/image_eval", help="output prefix")
         parser.add_argument("--resume", action="store_true",
@@ -169,20 +173,23 @@ class ImageTask(Task):
 
     @staticmethod
     def _key(row: dict) -> tuple:
-        # the checkpoint's training step is part of the cell: last.ckpt of a run that trained on is new weights
+        # the checkpoint's training step is part of the cell (last.ckpt of a run that trained on is new weights),
+        # and so is a diffusion checkpoint's DDIM convention (None for flows)
         return (row["checkpoint"], row.get("step"), row["solver"], row["steps"], row["guidance"], row["num_samples"],
-                row["seed"], row.get("precision", "32"))
+                row["seed"], row.get("precision", "32"), row.get("ddim_eps"))
 
-    def _cached(self, ckpt, step, solver, steps, guidance, n, seed, precision, metrics) -> list[dict] | None:
+    def _cached(self, ckpt, module, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
-        found = [self.done.get((str(ckpt), step, solver, steps, guidance_label(w), n, seed, precision))
-                 for w in guidance]
+        found = [self.done.get((str(ckpt), module.checkpoint_step, solver, steps, guidance_label(w), n, seed,
+                                module.sample_precision, getattr(module, "ddim_eps", None))) for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
         return None
 
     def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> None:
         module = load_module(ckpt, device=self.ctx.resolve_device(args.device), precision=args.precision)
+        if args.ddim_eps is not None and isinstance(module, DiffusionModule):
+            module.ddim_eps = args.ddim_eps
         method = method_name(module)
         dm = load_datamodule(ckpt)
         dm.setup()
@@ -201,8 +208,8 @@ class ImageTask(Task):
             budgets = budgets_of(solver, args)
             for steps in budgets:
                 self._cell += 1
-                cached = self._cached(ckpt, module.checkpoint_step, solver, steps, args.guidance,
-                                      int(labels.numel()), args.seed, module.sample_precision, metrics)
+                cached = self._cached(ckpt, module, solver, steps, args.guidance, int(labels.numel()), args.seed,
+                                      metrics)
                 if cached is not None:
                     rows += cached
                     continue
@@ -237,7 +244,7 @@ def lowest_seed(rows: list[dict]) -> list[dict]:
     """The rows of each cell's lowest seed: more seeds of a cell (FID's sampling noise) are for its spread, not
     extra points of a curve or a better 'best over w'."""
     def cell(r: dict) -> tuple:
-        return r["checkpoint"], r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32")
+        return r["checkpoint"], r.get("step"), r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32")
 
     first: dict[tuple, int] = {}
     for r in rows:
