@@ -191,8 +191,17 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
         gf("evaluate", "--task", "image", "--ckpt", dd, "--guidance", "2", "--nfe", "2", "--solver", "ddim",
            "--ddim-eps", conv, "--num-samples", 20, "--metrics", "agreement", "--classifier", clf, "--ref-num", 100,
            "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
+    # ... and --clip-x1 sets the clipping of x1_hat (TINY_CONFIG's DDPM has none): 1 is a new cell, none is not
+    for clip in ("1", "none"):
+        gf("evaluate", "--task", "image", "--ckpt", dd, "--guidance", "2", "--nfe", "2", "--solver", "ddim",
+           "--clip-x1", clip, "--num-samples", 20, "--metrics", "agreement", "--classifier", clf, "--ref-num", 100,
+           "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
     ddim = [r for r in json.loads(table.read_text()) if r["solver"] == "ddim"]
-    assert sorted(r["ddim_eps"] for r in ddim) == ["from_x1", "raw"] and all(r["guidance"] == 2.0 for r in ddim)
+    assert sorted((r["ddim_eps"], r["clip_x1"] or 0) for r in ddim) == [("from_x1", 0), ("raw", 0), ("raw", 1.0)]
+    assert all(r["guidance"] == 2.0 for r in ddim)
+    proc = gf("evaluate", "--task", "image", "--ckpt", dd, "--steps", "2", "--clip-x1", "0", cwd=tmp_path,
+              check=False)
+    assert proc.returncode != 0 and "--clip-x1" in proc.stderr and "'none'" in proc.stderr
 
 
 def test_evaluate_rejects_bad_metric(tmp_path):

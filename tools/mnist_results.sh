@@ -4,7 +4,7 @@
 #   .venv/bin/gf fit -c configs/mnist_ddpm.yaml --model.init_args.prediction v --trainer.default_root_dir runs/mnist_ddpm_v
 # then
 #   bash tools/mnist_results.sh curves     # domain FD + class agreement vs training step, w in {1,2}, NFE 20
-#   bash tools/mnist_results.sh ddimeps    # DDPM-eps with ADM's DDIM convention (from_x1) at steps 2k/4k/6k
+#   bash tools/mnist_results.sh ddimeps    # DDPM-eps's DDIM with ADM's convention and unclipped, at step 6k
 #   bash tools/mnist_results.sh probe      # the eps per-image-mean (DC) probe of the DDPM checkpoints
 #   bash tools/mnist_results.sh crosscheck # diffusers DDPMScheduler/DDIMScheduler around the same U-Net
 #   bash tools/mnist_results.sh sweep      # domain FD + agreement, w in {1,1.5,2,3} x NFE in {10,20,50}
@@ -58,10 +58,13 @@ case "${1:-sweep}" in
       --out results/mnist_curves.png
     ;;
   ddimeps)
-    # DDPM-eps with ADM's DDIM convention (from_x1) at the curve steps; the curves have the default (raw)
-    $GF evaluate --task image --ckpt "$(STEPS=${STEPS:-2000 4000 6000} steps_ckpts ddpm @ddim)" --ddim-eps from_x1 \
-      --guidance 1,2 --nfe 20 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
-      --out results/mnist_ddim_eps --resume
+    # DDPM-eps's DDIM at STEPS (default 6000) with ADM's convention (from_x1) and with no clipping of x1_hat (where
+    # the two conventions agree); the curves have the default, raw eps after clipping to [-1, 1]
+    CK=$(STEPS=${STEPS:-6000} steps_ckpts ddpm @ddim)
+    for opt in "--ddim-eps from_x1" "--clip-x1 none"; do
+      $GF evaluate --task image --ckpt "$CK" $opt --guidance 1,2 --nfe 20 --num-samples "${NUM_SAMPLES:-500}" \
+        --metrics fd,agreement --classifier "$CLF" --out results/mnist_ddim_eps --resume
+    done
     ;;
   probe)
     $PY bench/eps_dc_probe.py --ckpt "$(steps_ckpts ddpm "")" --out results/eps_dc_probe

@@ -88,6 +88,19 @@ def budgets_of(solver: str, args) -> list[int]:
     return [max(1, n // stages_of(solver)) for n in args.nfe]
 
 
+def clip_value(text: str) -> float | str:
+    """``--clip-x1``: a positive bound, or ``none`` (no clipping)."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
+    return value
+
+
 class ImageTask(Task):
     description = "FID / domain FD / class agreement of class-conditional image checkpoints over guidance x NFE."
 
@@ -118,6 +131,9 @@ class ImageTask(Task):
                             help="diffusion checkpoints: the noise a ddim step keeps after clipping x1_hat (raw: the "
                                  "net's, as diffusers; from_x1: re-derived from the clipped x1_hat, as ADM; default: "
                                  "the checkpoint's ddim_eps)")
+        parser.add_argument("--clip-x1", type=clip_value, default=None,
+                            help="diffusion checkpoints: clip x1_hat to [-C, C] in ddpm/ddim steps, or 'none' for no "
+                                 "clipping (default: the checkpoint's clip_x1)")
         add_precision_argument(parser)
         parser.add_argument("--out", default="results/image_eval", help="output prefix")
         parser.add_argument("--resume", action="store_true",
@@ -174,22 +190,26 @@ class ImageTask(Task):
     @staticmethod
     def _key(row: dict) -> tuple:
         # the checkpoint's training step is part of the cell (last.ckpt of a run that trained on is new weights),
-        # and so is a diffusion checkpoint's DDIM convention (None for flows)
+        # and so are a diffusion checkpoint's DDIM convention and clipping (None for flows)
         return (row["checkpoint"], row.get("step"), row["solver"], row["steps"], row["guidance"], row["num_samples"],
-                row["seed"], row.get("precision", "32"), row.get("ddim_eps"))
+                row["seed"], row.get("precision", "32"), row.get("ddim_eps"), row.get("clip_x1"))
 
     def _cached(self, ckpt, module, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
         found = [self.done.get((str(ckpt), module.checkpoint_step, solver, steps, guidance_label(w), n, seed,
-                                module.sample_precision, getattr(module, "ddim_eps", None))) for w in guidance]
+                                module.sample_precision, getattr(module, "ddim_eps", None),
+                                getattr(module, "clip_x1", None))) for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
         return None
 
     def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> None:
         module = load_module(ckpt, device=self.ctx.resolve_device(args.device), precision=args.precision)
-        if args.ddim_eps is not None and isinstance(module, DiffusionModule):
-            module.ddim_eps = args.ddim_eps
+        if isinstance(module, DiffusionModule):
+            if args.ddim_eps is not None:
+                module.ddim_eps = args.ddim_eps
+            if args.clip_x1 is not None:
+                module.clip_x1 = None if args.clip_x1 == "none" else args.clip_x1
         method = method_name(module)
         dm = load_datamodule(ckpt)
         dm.setup()
