@@ -72,7 +72,7 @@ model:
     sample_steps: 20
     sample_solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
     clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
-    ddim_eps: null  # after clipping, DDIM keeps the predicted eps (raw, diffusers) for eps nets; v nets re-derive it (from_x1, ADM)
+    ddim_eps: null  # from_x1 (ADM): after clipping, DDIM re-derives eps from the clipped x1_hat; raw (diffusers) breaks guidance (README)
 data:
   class_path: datamodules.images.MNISTDataModule
   init_args:

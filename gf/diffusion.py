@@ -59,11 +59,11 @@ class DiffusionModule(GuidedFlowModule):
         prediction: what the network predicts: ``"epsilon"`` (the noise ``x0``; the paper's setting) or ``"v"``.
         ddim_eps: the noise a ``ddim`` step carries when ``clip_x1`` clipped ``x1_hat``: ``"raw"`` keeps the
             predicted eps (diffusers' ``DDIMScheduler``), ``"from_x1"`` re-derives it from the clipped ``x1_hat``
-            (ADM's ``ddim_sample``). Default: ``"raw"`` when the network predicts eps (keep what the net
-            predicted), ``"from_x1"`` for v (neither is the net's output, and the pair stays consistent).
-            Measured on MNIST-5k, step 2000, NFE 20 (README): eps + raw had class agreement 0.904 / 0.990 at
-            w = 1 / 2 where eps + from_x1 had 0.848 / 0.976; v + raw fell to 0.746 at w = 2.
-            Without clipping the two are the same.
+            (ADM's ``ddim_sample``). Default (``None``): ``"from_x1"`` for every prediction. With guidance,
+            ``raw`` falls apart as an eps net trains: on MNIST-5k (README, NFE 20, w = 2) the eps net's class
+            agreement went 0.980 -> 0.660 from step 2,000 to 6,000 with ``raw``, while ``from_x1`` had 0.994 at
+            step 6,000 and the same FD at w = 1 (10.5); v + raw fell to 0.746 at w = 2 by step 2,000.
+            Without clipping the two are the same (step 6,000, unclipped: 0.992 at w = 2).
     """
 
     extra_solvers = DIFFUSION_SAMPLERS
@@ -115,7 +115,7 @@ class DiffusionModule(GuidedFlowModule):
             raise ValueError(f"unknown prediction {prediction!r}; choose one of {PREDICTIONS}")
         self.temperature, self.clip_x1, self.ode_t_max = float(temperature), clip_x1, float(ode_t_max)
         if ddim_eps is None:
-            ddim_eps = "raw" if prediction == "epsilon" else "from_x1"
+            ddim_eps = "from_x1"
         if ddim_eps not in ("raw", "from_x1"):
             raise ValueError(f"unknown ddim_eps {ddim_eps!r}; choose 'raw' (diffusers) or 'from_x1' (ADM)")
         self.prediction, self.ddim_eps = prediction, ddim_eps

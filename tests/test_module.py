@@ -203,6 +203,8 @@ def test_ddim_eps_conventions():
     assert out[0.5, "raw"].abs().max() <= 0.5 + 1e-6 and out[0.5, "from_x1"].abs().max() <= 0.5 + 1e-6
 
 
-def test_ddim_eps_default_follows_the_prediction():
-    assert DiffusionModule(small_net()).ddim_eps == "raw"
+def test_ddim_eps_default_is_adm_for_every_prediction():
+    # raw (diffusers' DDIM) with clipping breaks guided sampling of a trained eps net (README, "DDIM's clipping")
+    assert DiffusionModule(small_net()).ddim_eps == "from_x1"
     assert DiffusionModule(small_net(), prediction="v").ddim_eps == "from_x1"
+    assert DiffusionModule(small_net(), ddim_eps="raw").ddim_eps == "raw"

@@ -47,7 +47,8 @@ case "${1:-guidance}" in
     ;;
   steps)
     K=${K:-1,2,5,10,20,50,100,200}
-    # (the diffusion cells below were run with K in decreasing order; the order does not change a cell)
+    # (the diffusion cells below were run with K in decreasing order; the order does not change a cell; their DDIM
+    # keeps the raw eps after clipping, the default then: README "Offline RL")
     R=${STEPS_REPLAN:-4}
     $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.8 --guidance "${W_FLOW:-1.5}" \
       --steps "$K" --solver euler --noise-std 1.0 --replan-every "$R" \
@@ -57,7 +58,7 @@ case "${1:-guidance}" in
       --steps "${K_MID:-1,2,5,10,20,50,100}" --solver midpoint --noise-std 1.0 --replan-every "$R" \
       --out results/rl/hopper_medium_steps_flow$SUF --resume
     $GF evaluate --task rl --ckpt "$(run hopper_medium_diffusion)" --episodes "$EP" --rtg 0.8 --guidance "${W_DIFF:-2.0}" \
-      --steps "$K" --solver ddpm,ddim --temperature 0.5 --noise-std 1.0 --replan-every "$R" --clip-x1 5 \
+      --steps "$K" --solver ddpm,ddim --temperature 0.5 --noise-std 1.0 --replan-every "$R" --clip-x1 5 --ddim-eps raw \
       --out results/rl/hopper_medium_steps_diffusion$SUF --resume
     $PY tools/plot_rl_steps.py results/rl/hopper_medium_steps_flow$SUF.json results/rl/hopper_medium_steps_diffusion_v$SUF.json results/rl/hopper_medium_steps_diffusion_v_ddim$SUF.json \
       results/rl/hopper_medium_steps_diffusion$SUF.json --out results/rl/hopper_medium_steps$SUF.png

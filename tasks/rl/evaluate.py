@@ -170,7 +170,8 @@ def _cells(args, is_diffusion: bool, module_scheduler=None):
 def _key(row: dict) -> tuple:
     return tuple(str(row.get(k)) for k in ("checkpoint", "step", "env", "episodes", "seed", "rtg", "guidance", "solver",
                                              "steps", "noise_std", "temperature", "replan_every", "warm_start",
-                                             "max_episode_steps", "ref_scores", "clip_x1", "envs")  # prediction: by ckpt
+                                             "max_episode_steps", "ref_scores", "clip_x1", "envs",
+                                             "ddim_eps")  # prediction: by ckpt
                  ) + (str(row.get("precision", "32")),)  # rows from before --precision were fp32
 
 
@@ -205,6 +206,9 @@ class RLTask(Task):
         parser.add_argument("--clip-x1", type=float, default=None,
                             help="diffusion: clip the predicted plan x1_hat to [-C, C] in ddpm/ddim steps (default: "
                                  "the checkpoint's clip_x1; Decision Diffuser clips to its data range)")
+        parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
+                            help="diffusion: the noise a ddim step keeps after clipping x1_hat (raw: the net's, as "
+                                 "diffusers; from_x1: re-derived, as ADM; default: the checkpoint's, from_x1)")
         parser.add_argument("--replan-every", type=int, default=1, help="plan every k env steps (paper: 1)")
         parser.add_argument("--warm-start", type=float, default=None,
                             help="flow time t_w in (0, 1): start replans from the previous plan noised to t_w")
@@ -244,6 +248,10 @@ class RLTask(Task):
             if not is_diff:
                 raise ValueError("--clip-x1 applies to diffusion checkpoints; this one is a flow")
             module.clip_x1 = float(args.clip_x1)
+        if args.ddim_eps is not None:
+            if not is_diff:
+                raise ValueError("--ddim-eps applies to diffusion checkpoints; this one is a flow")
+            module.ddim_eps = args.ddim_eps
         data_raw = dataset_return(meta)
         data_norm = (data_raw - refs[0]) / (refs[1] - refs[0])
         out = Path(args.out)
@@ -260,7 +268,7 @@ class RLTask(Task):
                 "replan_every": s.replan_every, "warm_start": s.warm_start,
                 "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores,
                 "clip_x1": getattr(module, "clip_x1", None), "prediction": getattr(module, "prediction", "velocity"),
-                "envs": envs, "precision": module.sample_precision,
+                "envs": envs, "precision": module.sample_precision, "ddim_eps": getattr(module, "ddim_eps", None),
             }
             if _key(row) in done:
                 continue
