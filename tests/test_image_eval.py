@@ -275,3 +275,16 @@ def test_plots_use_each_cells_lowest_seed(tmp_path):
     assert [(r["checkpoint"], r["guidance"], r["seed"]) for r in kept] == [("a.ckpt", 1.0, 0), ("a.ckpt", 1.5, 0),
                                                                            ("b.ckpt", 1.0, 1)]
     assert all(p.stat().st_size > 0 for p in plot_sweep(rows, tmp_path / "sweep", "fid"))
+
+
+def test_sweep_plot_separates_ddim_conventions(tmp_path):
+    from tasks.image.evaluate import plot_sweep, series, series_label
+
+    def row(w, eps, fid, solver="ddim"):
+        return {"method": "DDPM", "solver": solver, "steps": 20, "nfe": 20, "guidance": w, "seed": 0,
+                "checkpoint": "a.ckpt", "step": 6000, "precision": "bf16", "fid": fid, "ddim_eps": eps}
+
+    rows = [row(1.0, "raw", 10.0), row(2.0, "raw", 100.0), row(1.0, "from_x1", 10.0), row(2.0, "from_x1", 17.0),
+            row(1.0, "from_x1", 12.0, solver="ddpm")]
+    assert {series_label(series(r)) for r in rows} == {"DDPM (ddim, raw)", "DDPM (ddim, from_x1)", "DDPM (ddpm)"}
+    assert all(p.stat().st_size > 0 for p in plot_sweep(rows, tmp_path / "sweep", "fid"))

@@ -272,6 +272,16 @@ def lowest_seed(rows: list[dict]) -> list[dict]:
     return [r for r in rows if r["seed"] == first[cell(r)]]
 
 
+def series(row: dict) -> tuple:
+    """A plotted series: method and solver, and a DDIM row's convention (``ddim_eps``), which changes its samples."""
+    return row["method"], row["solver"], row.get("ddim_eps") if row["solver"] == "ddim" else None
+
+
+def series_label(key: tuple) -> str:
+    method, solver, ddim_eps = key
+    return f"{method} ({solver}, {ddim_eps})" if ddim_eps else f"{method} ({solver})"
+
+
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
     """``{out}_{metric}_vs_w.png`` (a panel per method, a line per NFE) and ``{out}_pareto.png``, from each
     cell's lowest seed."""
@@ -282,16 +292,16 @@ def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
 
     out = Path(out)
     rows = lowest_seed(rows)
-    keys = sorted({(r["method"], r["solver"]) for r in rows})
+    keys = sorted({series(r) for r in rows}, key=str)
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
-    for ax, (method, solver) in zip(axes[0], keys):
-        sub = [r for r in rows if (r["method"], r["solver"]) == (method, solver)]
+    for ax, key in zip(axes[0], keys):
+        sub = [r for r in rows if series(r) == key]
         for nfe in sorted({r["nfe"] for r in sub}):
             # constant weights on the w axis; schedules (spec strings) are in the table and the Pareto plot
             pts = sorted((r["guidance"], r[metric]) for r in sub if r["nfe"] == nfe and not isinstance(r["guidance"], str))
             if pts:
                 ax.plot(*zip(*pts), marker="o", label=f"NFE {nfe:g}")
-        ax.set_title(f"{method} ({solver})")
+        ax.set_title(series_label(key))
         ax.set_xlabel("guidance weight w")
         ax.set_ylabel(metric)
         ax.legend(fontsize=7)
@@ -302,13 +312,13 @@ def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
     if len(keys) > 1:
         lower_better = metric != "agreement"
         fig, ax = plt.subplots(figsize=(4.5, 3.4))
-        for method, solver in keys:
-            sub = [r for r in rows if (r["method"], r["solver"]) == (method, solver)]
+        for key in keys:
+            sub = [r for r in rows if series(r) == key]
             best = []
             for nfe in sorted({r["nfe"] for r in sub}):
                 vals = [r[metric] for r in sub if r["nfe"] == nfe and not math.isnan(r[metric])]
                 best.append((nfe, min(vals) if lower_better else max(vals)))
-            ax.plot(*zip(*best), marker="o", label=f"{method} ({solver})")
+            ax.plot(*zip(*best), marker="o", label=series_label(key))
         ax.set_xlabel("NFE")
         ax.set_ylabel(f"best {metric} over w")
         ax.set_xscale("log")
