@@ -38,3 +38,11 @@ def test_curves_plot_from_rows(tmp_path, capsys):
                    "--out", str(tmp_path / "c.png")])
     assert out.is_file() and out.stat().st_size > 0
     assert "fd\tDDPM\tmidpoint\tnfe=20\tw=2.0\tstep=2000\t45" in capsys.readouterr().out
+
+
+def test_ddim_conventions_are_separate_curves():
+    rows = [{"method": "DDPM", "solver": "ddim", "nfe": 20, "guidance": 2.0, "step": s, "ddim_eps": e, "fd": fd}
+            for s, e, fd in ((1000, "raw", 30.0), (2000, "raw", 100.0), (1000, "from_x1", 30.0), (2000, "from_x1", 17.0))]
+    curves = pc.curves(rows, "fd")
+    assert curves[("DDPM", "ddim, raw", 20, 2.0)] == [(1000, 30.0), (2000, 100.0)]
+    assert curves[("DDPM", "ddim, from_x1", 20, 2.0)] == [(1000, 30.0), (2000, 17.0)]

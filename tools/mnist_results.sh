@@ -58,8 +58,8 @@ case "${1:-sweep}" in
       --out results/mnist_curves.png
     ;;
   ddimeps)
-    # DDPM-eps's DDIM at STEPS (default 6000) with ADM's convention (from_x1) and with no clipping of x1_hat (where
-    # the two conventions agree); the curves have the default, raw eps after clipping to [-1, 1]
+    # DDPM-eps's DDIM at STEPS (default 6000) with ADM's convention (from_x1, the default) and with no clipping of
+    # x1_hat (where the two conventions agree); the curves have both raw (the default before) and from_x1
     CK=$(STEPS=${STEPS:-6000} steps_ckpts ddpm @ddim)
     for opt in "--ddim-eps from_x1" "--clip-x1 none"; do
       $GF evaluate --task image --ckpt "$CK" $opt --guidance 1,2 --nfe 20 --num-samples "${NUM_SAMPLES:-500}" \

@@ -32,7 +32,9 @@ def curves(rows: list[dict], metric: str) -> dict[tuple, list[tuple[int, float]]
     for r in rows:
         if metric not in r:
             raise KeyError(f"row for {r.get('checkpoint')} has no {metric!r}; columns: {sorted(r)}")
-        key = (r["method"], r["solver"], r["nfe"], r["guidance"])
+        # a DDIM row's convention (ddim_eps: raw or from_x1) changes its samples: its own line
+        solver = f"{r['solver']}, {r['ddim_eps']}" if r["solver"] == "ddim" and r.get("ddim_eps") else r["solver"]
+        key = (r["method"], solver, r["nfe"], r["guidance"])
         out.setdefault(key, []).append((step_of(r), float(r[metric])))
     return {k: sorted(v) for k, v in sorted(out.items(), key=lambda kv: tuple(map(str, kv[0])))}
 
