@@ -123,6 +123,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--config", default=str(ROOT / "configs/mnist_ddpm.yaml"))
     p.add_argument("--steps", type=int, default=1000, help="training steps (compare with a gf checkpoint of as many)")
     p.add_argument("--gf-ckpt", default=None, help="a gf DiffusionModule checkpoint to score side by side")
+    p.add_argument("--gf-ddim-eps", choices=("raw", "from_x1"), default="raw",
+                   help="the DDIM convention of gf's own rows (raw: as diffusers keeps the eps after clipping)")
     p.add_argument("--guidance", default="1,2")
     p.add_argument("--sample-steps", type=int, default=20, help="DDIM steps (NFE) for both")
     p.add_argument("--num-samples", type=int, default=500)
@@ -157,9 +159,13 @@ def main(argv=None) -> list[dict]:
         print(format_table(rows[-1:]), flush=True)
     if args.gf_ckpt:
         module = load_module(args.gf_ckpt, device="cpu")
+        # like for like with diffusers' DDIMScheduler(clip_sample=True), which keeps the net's eps after clipping
+        # (gf's default is ADM's from_x1: README "DDIM's clipping convention"); --gf-ddim-eps from_x1 for gf's own
+        module.ddim_eps = args.gf_ddim_eps
         res = sample_sweep(module, ws, labels, steps=args.sample_steps, solver="ddim", seed=args.seed, batch_size=250)
         for i, w in enumerate(ws):
             rows.append({"impl": f"gf DiffusionModule ({Path(args.gf_ckpt).name})", "guidance": w, **common,
+                         "ddim_eps": module.ddim_eps, "clip_x1": module.clip_x1,
                          **score(res.samples[i], labels, ext, ref, args.classifier)})
             print(format_table(rows[-1:]), flush=True)
         # the same gf-trained net under diffusers' DDIM: separates the sampler from the training

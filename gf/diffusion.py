@@ -119,6 +119,8 @@ class DiffusionModule(GuidedFlowModule):
         if ddim_eps not in ("raw", "from_x1"):
             raise ValueError(f"unknown ddim_eps {ddim_eps!r}; choose 'raw' (diffusers) or 'from_x1' (ADM)")
         self.prediction, self.ddim_eps = prediction, ddim_eps
+        if "ddim_eps" in self.hparams:  # checkpoints keep the resolved convention, not None, so a later default
+            self.hparams["ddim_eps"] = ddim_eps  # cannot change how they sample
 
     def regression_target(self, ps) -> Tensor:
         """The noise ``x0`` (``||eps_theta - x0||^2``), or ``v = alpha x0 - sigma x1`` for v-prediction."""

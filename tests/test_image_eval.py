@@ -194,7 +194,7 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
     # ... and --clip-x1 sets the clipping of x1_hat (TINY_CONFIG's DDPM has none): 1 is a new cell, none is not
     for clip in ("1", "none"):
         gf("evaluate", "--task", "image", "--ckpt", dd, "--guidance", "2", "--nfe", "2", "--solver", "ddim",
-           "--clip-x1", clip, "--num-samples", 20, "--metrics", "agreement", "--classifier", clf, "--ref-num", 100,
+           "--ddim-eps", "raw", "--clip-x1", clip, "--num-samples", 20, "--metrics", "agreement", "--classifier", clf, "--ref-num", 100,
            "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
     ddim = [r for r in json.loads(table.read_text()) if r["solver"] == "ddim"]
     assert sorted((r["ddim_eps"], r["clip_x1"] or 0) for r in ddim) == [("from_x1", 0), ("raw", 0), ("raw", 1.0)]
@@ -202,6 +202,8 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
     proc = gf("evaluate", "--task", "image", "--ckpt", dd, "--steps", "2", "--clip-x1", "0", cwd=tmp_path,
               check=False)
     assert proc.returncode != 0 and "--clip-x1" in proc.stderr and "'none'" in proc.stderr
+    proc = gf("evaluate", "--task", "image", "--ckpt", ",", "--steps", "2", cwd=tmp_path, check=False)
+    assert proc.returncode != 0 and "names no checkpoint" in proc.stderr
 
 
 def test_evaluate_rejects_bad_metric(tmp_path):
@@ -278,13 +280,20 @@ def test_plots_use_each_cells_lowest_seed(tmp_path):
 
 
 def test_sweep_plot_separates_ddim_conventions(tmp_path):
-    from tasks.image.evaluate import plot_sweep, series, series_label
+    from tasks.image.evaluate import lowest_seed, plot_sweep, series, series_label
 
     def row(w, eps, fid, solver="ddim"):
         return {"method": "DDPM", "solver": solver, "steps": 20, "nfe": 20, "guidance": w, "seed": 0,
-                "checkpoint": "a.ckpt", "step": 6000, "precision": "bf16", "fid": fid, "ddim_eps": eps}
+                "num_samples": 500, "checkpoint": "a.ckpt", "step": 6000, "precision": "bf16", "fid": fid,
+                "ddim_eps": eps, "clip_x1": 1.0}
 
     rows = [row(1.0, "raw", 10.0), row(2.0, "raw", 100.0), row(1.0, "from_x1", 10.0), row(2.0, "from_x1", 17.0),
-            row(1.0, "from_x1", 12.0, solver="ddpm")]
-    assert {series_label(series(r)) for r in rows} == {"DDPM (ddim, raw)", "DDPM (ddim, from_x1)", "DDPM (ddpm)"}
+            row(1.0, "from_x1", 12.0, solver="ddpm"), dict(row(2.0, "raw", 19.0), clip_x1=None),
+            dict(row(2.0, "from_x1", 30.0), step=2000)]
+    assert {series_label(series(r)) for r in rows} == {
+        "DDPM (ddim, raw, clip 1.0) step 6000", "DDPM (ddim, from_x1, clip 1.0) step 6000",
+        "DDPM (ddpm, clip 1.0) step 6000", "DDPM (ddim, raw, clip none) step 6000",
+        "DDPM (ddim, from_x1, clip 1.0) step 2000"}
+    # each convention, clipping and step is its own cell: none is dropped as another one's extra seed
+    assert len(lowest_seed(rows)) == len(rows)
     assert all(p.stat().st_size > 0 for p in plot_sweep(rows, tmp_path / "sweep", "fid"))

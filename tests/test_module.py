@@ -208,3 +208,5 @@ def test_ddim_eps_default_is_adm_for_every_prediction():
     assert DiffusionModule(small_net()).ddim_eps == "from_x1"
     assert DiffusionModule(small_net(), prediction="v").ddim_eps == "from_x1"
     assert DiffusionModule(small_net(), ddim_eps="raw").ddim_eps == "raw"
+    # the hyper-parameters (what a checkpoint rebuilds from) hold the resolved convention, not None
+    assert DiffusionModule(small_net()).hparams["ddim_eps"] == "from_x1"

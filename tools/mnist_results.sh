@@ -16,6 +16,7 @@
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
 # the cells already computed (delete the .json to recompute). Outputs go to results/.
 set -euo pipefail
+shopt -s inherit_errexit  # a failing $(at_step ...) stops the script (checkpoint paths are assigned before use)
 cd "$(dirname "$0")/.."
 export PYTHONWARNINGS=ignore
 GF=.venv/bin/gf
@@ -51,6 +52,7 @@ case "${1:-sweep}" in
   curves)
     CK="$(steps_ckpts fmot ""),$(steps_ckpts fmcs ""),$(steps_ckpts ddpm @ddim),$(steps_ckpts ddpm_v @ddim)"
     CK=$(echo "$CK" | sed 's/,,*/,/g; s/^,//; s/,$//')
+    [ -n "$CK" ] || { echo "mnist_results.sh curves: no step=N checkpoints in $RUNS/mnist_*/checkpoints" >&2; exit 1; }
     $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance 1,2 --nfe 20 \
       --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
       --out results/mnist_curves --resume
@@ -61,26 +63,31 @@ case "${1:-sweep}" in
     # DDPM-eps's DDIM at STEPS (default 6000) with ADM's convention (from_x1, the default) and with no clipping of
     # x1_hat (where the two conventions agree); the curves have both raw (the default before) and from_x1
     CK=$(STEPS=${STEPS:-6000} steps_ckpts ddpm @ddim)
+    [ -n "$CK" ] || { echo "mnist_results.sh ddimeps: no DDPM checkpoint at steps ${STEPS:-6000}" >&2; exit 1; }
     for opt in "--ddim-eps from_x1" "--clip-x1 none"; do
       $GF evaluate --task image --ckpt "$CK" $opt --guidance 1,2 --nfe 20 --num-samples "${NUM_SAMPLES:-500}" \
         --metrics fd,agreement --classifier "$CLF" --out results/mnist_ddim_eps --resume
     done
     ;;
   probe)
-    $PY bench/eps_dc_probe.py --ckpt "$(steps_ckpts ddpm "")" --out results/eps_dc_probe
+    CK=$(STEPS=${STEPS:-1000 2000} steps_ckpts ddpm "")
+    $PY bench/eps_dc_probe.py --ckpt "$CK" --out results/eps_dc_probe
     ;;
   crosscheck)
     S=${XSTEPS:-1000}
-    $PY bench/diffusers_crosscheck.py --steps "$S" --gf-ckpt "$(ls "$RUNS"/mnist_ddpm/checkpoints/*-step=$S.ckpt | head -n 1)" \
+    CK=$(at_step ddpm "$S")
+    $PY bench/diffusers_crosscheck.py --steps "$S" --gf-ckpt "$CK" \
       --out results/diffusers_crosscheck
     ;;
   sweep)
-    $GF evaluate --task image --ckpt "$(final fmot),$(final fmcs),$(final ddpm)@ddim+ddpm" --solver midpoint \
+    A=$(final fmot) B=$(final fmcs) C=$(final ddpm)
+    $GF evaluate --task image --ckpt "$A,$B,$C@ddim+ddpm" --solver midpoint \
       --guidance 1,1.5,2,3 --nfe 10,20,50 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement \
       --classifier "$CLF" --out results/mnist_sweep --resume
     ;;
   schedules)
-    $GF evaluate --task image --ckpt "$(final fmot),$(final ddpm_v)@ddim" --solver midpoint \
+    A=$(final fmot) B=$(final ddpm_v)
+    $GF evaluate --task image --ckpt "$A,$B@ddim" --solver midpoint \
       --guidance "${SCHEDULES:-1,1.5,2,3,interval:2:0.2:0.8,interval:3:0.2:0.8}" \
       --nfe 10,20 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
       --out results/mnist_schedules --resume
@@ -118,8 +125,9 @@ case "${1:-sweep}" in
     # FID's sampling noise: seeds 0-2 of the generated set at one headline cell (seed 0 is the headline row)
     m=${FID_METHOD:-fmot}
     case $m in ddpm*) sv=ddim ;; *) sv=midpoint ;; esac
+    CK=$(final "$m")
     for seed in 0 1 2; do
-      $GF evaluate --task image --ckpt "$(final "$m")" --solver "$sv" --guidance "${FID_W:-1}" --nfe 20 \
+      $GF evaluate --task image --ckpt "$CK" --solver "$sv" --guidance "${FID_W:-1}" --nfe 20 \
         --num-samples 4500 --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --seed "$seed" \
         --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid4500 --resume
     done

@@ -1,7 +1,8 @@
 """Learning curves from a ``gf evaluate --task image`` table over checkpoints of several training steps.
 
 Reads ``{rows}.json``, takes each row's training step from its ``step`` (the checkpoint's ``global_step``, which
-``gf evaluate`` records) or else from a checkpoint name such as ``.../epoch=7-step=500.ckpt``, and plots ``metric`` vs step, one line per method x solver x guidance.
+``gf evaluate`` records) or else from a checkpoint name such as ``.../epoch=7-step=500.ckpt``, and plots ``metric``
+vs step, one line per method x solver (x DDIM convention) x guidance.
 Writes the PNG and prints the table it plotted (method, step, guidance, metric).
 
     python tools/plot_curves.py --rows results/mnist_curves.json --metric fd --out results/mnist_curves.png

@@ -9,7 +9,8 @@ balanced, the same noise for every ``w``), and scores them with
 
 against the real images of the checkpoint's own DataModule (reference statistics cached in
 ``--ref-cache``). Every row carries its provenance (reference set, sample count, extractor, solver,
-steps, NFE, guidance, seed, checkpoint). Outputs ``{out}.csv``, ``{out}.json``, ``{out}_fid_vs_w.png``
+steps, NFE, guidance, seed, checkpoint and its training step, and a diffusion checkpoint's ``ddim_eps`` and
+``clip_x1``). Outputs ``{out}.csv``, ``{out}.json``, ``{out}_fid_vs_w.png``
 (``fig:imagenet64`` (a)) and, with several methods, ``{out}_pareto.png`` (best score vs NFE per method,
 ``fig:imagenet64_efficiency``). Under ``torchrun`` the sampling batches are split across the ranks and gathered
 on rank 0, which computes the metrics and writes the outputs; the rows equal one process's (:mod:`gf.distributed`).
@@ -146,6 +147,8 @@ class ImageTask(Task):
             raise SystemExit(f"gf evaluate --task image: unknown metric(s) {unknown}; choose from {', '.join(METRICS)}")
         if (args.steps is None) == (args.nfe is None):
             raise SystemExit("gf evaluate --task image: give exactly one of --steps and --nfe")
+        if not any(c.strip() for c in args.ckpt.split(",")):
+            raise SystemExit(f"gf evaluate --task image: --ckpt {args.ckpt!r} names no checkpoint")
         solvers = [s.strip() for s in args.solver.split(",") if s.strip()]
         # under torchrun every rank samples its share of the batches; rank 0 scores and writes (gf.distributed)
         self.ctx = ctx = current()
@@ -189,16 +192,15 @@ class ImageTask(Task):
 
     @staticmethod
     def _key(row: dict) -> tuple:
-        # the checkpoint's training step is part of the cell (last.ckpt of a run that trained on is new weights),
-        # and so are a diffusion checkpoint's DDIM convention and clipping (None for flows)
-        return (row["checkpoint"], row.get("step"), row["solver"], row["steps"], row["guidance"], row["num_samples"],
-                row["seed"], row.get("precision", "32"), row.get("ddim_eps"), row.get("clip_x1"))
+        return cell_key(row)
 
     def _cached(self, ckpt, module, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
-        found = [self.done.get((str(ckpt), module.checkpoint_step, solver, steps, guidance_label(w), n, seed,
-                                module.sample_precision, getattr(module, "ddim_eps", None),
-                                getattr(module, "clip_x1", None))) for w in guidance]
+        proto = {"checkpoint": str(ckpt), "step": module.checkpoint_step, "solver": solver, "steps": steps,
+                 "num_samples": n, "seed": seed, "precision": module.sample_precision}
+        if isinstance(module, DiffusionModule):
+            proto.update(ddim_eps=module.ddim_eps, clip_x1=module.clip_x1)
+        found = [self.done.get(cell_key({**proto, "guidance": guidance_label(w)})) for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
         return None
@@ -260,11 +262,20 @@ class ImageTask(Task):
                 self._checkpoint_table(args)
 
 
+def cell_key(row: dict, seed: bool = True) -> tuple:
+    """What makes a row's samples: the checkpoint and its training step (last.ckpt of a run that trained on is new
+    weights), solver, steps, guidance, sample count, seed, precision, and a diffusion checkpoint's DDIM convention
+    and clipping (absent for flows). ``--resume`` reuses a row only for the same key."""
+    return (row["checkpoint"], row.get("step"), row["solver"], row["steps"], str(row["guidance"]),
+            row.get("num_samples"), row["seed"] if seed else None, row.get("precision", "32"), row.get("ddim_eps"),
+            row.get("clip_x1"))
+
+
 def lowest_seed(rows: list[dict]) -> list[dict]:
     """The rows of each cell's lowest seed: more seeds of a cell (FID's sampling noise) are for its spread, not
     extra points of a curve or a better 'best over w'."""
     def cell(r: dict) -> tuple:
-        return r["checkpoint"], r.get("step"), r["solver"], r["steps"], str(r["guidance"]), r.get("precision", "32")
+        return cell_key(r, seed=False)
 
     first: dict[tuple, int] = {}
     for r in rows:
@@ -273,13 +284,17 @@ def lowest_seed(rows: list[dict]) -> list[dict]:
 
 
 def series(row: dict) -> tuple:
-    """A plotted series: method and solver, and a DDIM row's convention (``ddim_eps``), which changes its samples."""
-    return row["method"], row["solver"], row.get("ddim_eps") if row["solver"] == "ddim" else None
+    """A plotted series: method, solver and training step, and a diffusion sampler's clipping (``clip_x1``) and a
+    DDIM row's convention (``ddim_eps``), which change its samples."""
+    diffusion = row["solver"] in DIFFUSION_SAMPLERS
+    return (row["method"], row["solver"], row.get("ddim_eps") if row["solver"] == "ddim" else None,
+            (row.get("clip_x1") or "none") if diffusion else None, row.get("step"))
 
 
 def series_label(key: tuple) -> str:
-    method, solver, ddim_eps = key
-    return f"{method} ({solver}, {ddim_eps})" if ddim_eps else f"{method} ({solver})"
+    method, solver, ddim_eps, clip, step = key
+    parts = [solver] + ([ddim_eps] if ddim_eps else []) + ([f"clip {clip}"] if clip is not None else [])
+    return f"{method} ({', '.join(map(str, parts))})" + (f" step {step}" if step is not None else "")
 
 
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:

@@ -208,7 +208,7 @@ class RLTask(Task):
                                  "the checkpoint's clip_x1; Decision Diffuser clips to its data range)")
         parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
                             help="diffusion: the noise a ddim step keeps after clipping x1_hat (raw: the net's, as "
-                                 "diffusers; from_x1: re-derived, as ADM; default: the checkpoint's, from_x1)")
+                                 "diffusers; from_x1: re-derived, as ADM; default: the checkpoint's, from_x1 if unset)")
         parser.add_argument("--replan-every", type=int, default=1, help="plan every k env steps (paper: 1)")
         parser.add_argument("--warm-start", type=float, default=None,
                             help="flow time t_w in (0, 1): start replans from the previous plan noised to t_w")
