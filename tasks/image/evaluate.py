@@ -161,7 +161,7 @@ class ImageTask(Task):
         self.done = {}
         previous = Path(str(args.out) + ".json")
         if ctx.is_main and args.resume and previous.is_file():
-            self.done = {self._key(r): r for r in json.loads(previous.read_text())}
+            self.done = {cell_key(r): r for r in json.loads(previous.read_text())}
         self.done = broadcast_from_rank0(self.done, ctx)  # every rank skips the same cells
         self.rows: list[dict] = []
         items = []
@@ -182,17 +182,13 @@ class ImageTask(Task):
         return rows
 
     def _all_rows(self) -> list[dict]:
-        keys = {self._key(r) for r in self.rows}
+        keys = {cell_key(r) for r in self.rows}
         return [r for k, r in self.done.items() if k not in keys] + self.rows
 
     def _checkpoint_table(self, args) -> None:
         """Write the table after every cell, so an interrupted sweep can ``--resume``."""
         if self.ctx.is_main:
             write_table(self._all_rows(), args.out)
-
-    @staticmethod
-    def _key(row: dict) -> tuple:
-        return cell_key(row)
 
     def _cached(self, ckpt, module, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
@@ -274,13 +270,11 @@ def cell_key(row: dict, seed: bool = True) -> tuple:
 def lowest_seed(rows: list[dict]) -> list[dict]:
     """The rows of each cell's lowest seed: more seeds of a cell (FID's sampling noise) are for its spread, not
     extra points of a curve or a better 'best over w'."""
-    def cell(r: dict) -> tuple:
-        return cell_key(r, seed=False)
-
     first: dict[tuple, int] = {}
     for r in rows:
-        first[cell(r)] = min(first.get(cell(r), r["seed"]), r["seed"])
-    return [r for r in rows if r["seed"] == first[cell(r)]]
+        k = cell_key(r, seed=False)
+        first[k] = min(first.get(k, r["seed"]), r["seed"])
+    return [r for r in rows if r["seed"] == first[cell_key(r, seed=False)]]
 
 
 def series(row: dict) -> tuple:
