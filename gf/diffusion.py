@@ -42,7 +42,10 @@ from gf.module import GuidedFlowModule
 from gf.paths import Scheduler, VPScheduler
 from gf.solvers import METHODS, Known, ODESolution, check_method, check_steps
 
-__all__ = ["DiffusionModule", "DIFFUSION_SAMPLERS"]
+__all__ = ["DiffusionModule", "DIFFUSION_SAMPLERS", "DDIM_EPS", "override_sampling"]
+
+#: the two DDIM conventions of ``DiffusionModule.ddim_eps`` (diffusers' and ADM's)
+DDIM_EPS = ("raw", "from_x1")
 
 DIFFUSION_SAMPLERS = ("ddpm", "ddim")
 PREDICTIONS = ("epsilon", "v")
@@ -116,7 +119,7 @@ class DiffusionModule(GuidedFlowModule):
         self.temperature, self.clip_x1, self.ode_t_max = float(temperature), clip_x1, float(ode_t_max)
         if ddim_eps is None:
             ddim_eps = "from_x1"
-        if ddim_eps not in ("raw", "from_x1"):
+        if ddim_eps not in DDIM_EPS:
             raise ValueError(f"unknown ddim_eps {ddim_eps!r}; choose 'raw' (diffusers) or 'from_x1' (ADM)")
         self.prediction, self.ddim_eps = prediction, ddim_eps
         if "ddim_eps" in self.hparams:  # checkpoints keep the resolved convention, not None, so a later default
@@ -203,3 +206,25 @@ class DiffusionModule(GuidedFlowModule):
         traj = torch.stack(states) if states is not None else None
         return ODESolution(x=x, nfe=steps, t=grid if return_trajectory else None, trajectory=traj)
 
+
+
+def override_sampling(module: GuidedFlowModule, ddim_eps: str | None = None, clip_x1: float | str | None = None,
+                      strict: bool = False) -> bool:
+    """Replace a loaded diffusion checkpoint's DDIM convention and ``x1_hat`` clipping (``--ddim-eps``,
+    ``--clip-x1`` of ``gf evaluate``); ``None`` keeps the checkpoint's, ``clip_x1="none"`` turns clipping off.
+
+    A flow has neither: it is left as it is (``False`` is returned), or, with ``strict``, refused with a
+    ``ValueError`` that names the option. Returns whether ``module`` is a :class:`DiffusionModule`.
+    """
+    given = [opt for opt, v in (("--ddim-eps", ddim_eps), ("--clip-x1", clip_x1)) if v is not None]
+    if not isinstance(module, DiffusionModule):
+        if strict and given:
+            raise ValueError(f"{' and '.join(given)} applies to diffusion checkpoints; this one is a flow")
+        return False
+    if ddim_eps is not None:
+        if ddim_eps not in DDIM_EPS:
+            raise ValueError(f"--ddim-eps: expected one of {DDIM_EPS}, got {ddim_eps!r}")
+        module.ddim_eps = ddim_eps
+    if clip_x1 is not None:
+        module.clip_x1 = None if clip_x1 == "none" else float(clip_x1)
+    return True

@@ -12,7 +12,8 @@ from gf.precision import SAMPLE_PRECISIONS
 from gf.schedules import parse_guidance
 
 __all__ = ["OneLineArgumentParser", "positive_int", "float_list", "int_list", "positive_int_list", "solver_name",
-           "str_list", "guidance_value", "guidance_list", "add_precision_argument"]
+           "str_list", "guidance_value", "guidance_list", "clip_value", "add_precision_argument",
+           "add_diffusion_sampling_arguments"]
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -91,6 +92,31 @@ def guidance_list(text: str) -> list:
         return [parse_guidance(v) for v in str_list(text)]
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def clip_value(text: str) -> float | str:
+    """``--clip-x1``: a positive bound ``"5"`` -> ``5.0``, or ``"none"`` (no clipping)."""
+    if text.strip().lower() == "none":
+        return "none"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
+    return value
+
+
+def add_diffusion_sampling_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--ddim-eps raw|from_x1`` and ``--clip-x1 C|none``: a diffusion checkpoint's DDIM convention and clipping
+    of the predicted data ``x1_hat``, applied with :func:`gf.diffusion.override_sampling`."""
+    parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
+                        help="diffusion checkpoints: the noise a ddim step keeps after clipping x1_hat (raw: the "
+                             "net's, as diffusers; from_x1: re-derived from the clipped x1_hat, as ADM; default: "
+                             "the checkpoint's ddim_eps)")
+    parser.add_argument("--clip-x1", type=clip_value, default=None,
+                        help="diffusion checkpoints: clip x1_hat to [-C, C] in ddpm/ddim steps, or 'none' for no "
+                             "clipping (default: the checkpoint's clip_x1)")
 
 
 def add_precision_argument(parser: argparse.ArgumentParser) -> None:

@@ -210,3 +210,31 @@ def test_ddim_eps_default_is_adm_for_every_prediction():
     assert DiffusionModule(small_net(), ddim_eps="raw").ddim_eps == "raw"
     # the hyper-parameters (what a checkpoint rebuilds from) hold the resolved convention, not None
     assert DiffusionModule(small_net()).hparams["ddim_eps"] == "from_x1"
+
+
+@pytest.mark.parametrize("ddim_eps, clip, expect", [
+    (None, None, ("raw", 0.5)),        # nothing given: the checkpoint's settings stay
+    ("from_x1", None, ("from_x1", 0.5)),
+    (None, "none", ("raw", None)),     # "none" turns clipping off
+    ("from_x1", 2.0, ("from_x1", 2.0)),
+])
+def test_override_sampling_of_a_diffusion_module(ddim_eps, clip, expect):
+    from gf.diffusion import override_sampling
+
+    m = DiffusionModule(small_net(), clip_x1=0.5, ddim_eps="raw")
+    assert override_sampling(m, ddim_eps, clip) is True
+    assert (m.ddim_eps, m.clip_x1) == expect
+
+
+def test_override_sampling_of_a_flow_is_ignored_or_refused():
+    from gf.diffusion import override_sampling
+
+    flow = GuidedFlowModule(small_net())
+    assert override_sampling(flow, None, None, strict=True) is False  # nothing asked: nothing to refuse
+    assert override_sampling(flow, "raw", 1.0) is False and not hasattr(flow, "ddim_eps")
+    with pytest.raises(ValueError, match=r"--ddim-eps and --clip-x1 applies to diffusion checkpoints"):
+        override_sampling(flow, "raw", 1.0, strict=True)
+    with pytest.raises(ValueError, match=r"^--clip-x1 applies"):
+        override_sampling(flow, None, "none", strict=True)
+    with pytest.raises(ValueError, match="--ddim-eps: expected one of"):
+        override_sampling(DiffusionModule(small_net()), "clip", None)

@@ -46,3 +46,21 @@ def test_ddim_conventions_are_separate_curves():
     curves = pc.curves(rows, "fd")
     assert curves[("DDPM", "ddim, raw", 20, 2.0)] == [(1000, 30.0), (2000, 100.0)]
     assert curves[("DDPM", "ddim, from_x1", 20, 2.0)] == [(1000, 30.0), (2000, 17.0)]
+
+
+RL_TOOL = Path(__file__).resolve().parents[1] / "tools" / "plot_rl_steps.py"
+_rl_spec = importlib.util.spec_from_file_location("plot_rl_steps", RL_TOOL)
+prs = importlib.util.module_from_spec(_rl_spec)
+_rl_spec.loader.exec_module(prs)
+
+
+@pytest.mark.parametrize("row, name", [
+    ({"checkpoint": "runs/d4rl/dd/checkpoints/last.ckpt", "solver": "ddim", "ddim_eps": "raw"}, "dd ddim raw"),
+    ({"checkpoint": "runs/d4rl/dd/checkpoints/last.ckpt", "solver": "ddim", "ddim_eps": "from_x1"},
+     "dd ddim from_x1"),
+    ({"checkpoint": "runs/d4rl/dd/checkpoints/last.ckpt", "solver": "ddpm", "ddim_eps": "raw"}, "dd ddpm"),
+    ({"checkpoint": "runs/d4rl/fl/checkpoints/last.ckpt", "solver": "euler", "ddim_eps": None}, "fl euler"),
+    ({"checkpoint": "x.ckpt", "method": "FM-OT", "solver": "euler"}, "FM-OT euler"),
+])
+def test_rl_steps_line_per_ddim_convention(row, name):
+    assert prs.line_name(row) == name

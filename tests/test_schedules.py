@@ -139,3 +139,18 @@ def test_list_parsers():
     for fn, bad in ((float_list, "1,x"), (int_list, "1.5")):
         with pytest.raises(argparse.ArgumentTypeError, match="comma-separated"):
             fn(bad)
+
+
+@pytest.mark.parametrize("text, expected", [("5", 5.0), ("0.5", 0.5), ("none", "none"), (" NONE ", "none")])
+def test_clip_value(text, expected):
+    from gf.parsing import clip_value
+
+    assert clip_value(text) == expected
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "x", "nan"])
+def test_clip_value_errors(bad):
+    from gf.parsing import clip_value
+
+    with pytest.raises(argparse.ArgumentTypeError, match="positive number or 'none'"):
+        clip_value(bad)

@@ -20,6 +20,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from gf.plotting import _mpl  # noqa: E402
 
 
+def line_name(row: dict) -> str:
+    """``"{run} {solver}"``, and a ``ddim`` row's ``ddim_eps`` (its two conventions sample differently)."""
+    run = Path(row["checkpoint"]).parent.parent.name if "checkpoints" in row["checkpoint"] else row["method"]
+    eps = f" {row['ddim_eps']}" if row["solver"] == "ddim" and row.get("ddim_eps") else ""
+    return f"{run} {row['solver']}{eps}"
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("rows", nargs="+")
@@ -34,9 +41,8 @@ def main(argv=None) -> None:
     if not rows:
         sys.exit("plot_rl_steps: none of the given result files exists")
     lines: dict[str, list] = {}
-    for r in rows:  # one line per run (its directory name) and solver
-        run = Path(r["checkpoint"]).parent.parent.name if "checkpoints" in r["checkpoint"] else r["method"]
-        lines.setdefault(f"{run} {r['solver']}", []).append(r)
+    for r in rows:  # one line per run (its directory name), solver and DDIM convention
+        lines.setdefault(line_name(r), []).append(r)
     plt = _mpl()
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for name, rs in lines.items():

@@ -6,6 +6,7 @@
 #   bash tools/rl_results.sh seeds       # the guidance tables over training seeds 0,1,2 (mean and spread across seeds)
 #   bash tools/rl_results.sh guidance    # normalized return vs w in 1..3 (tab:guidance_rl), next to the data's
 #   bash tools/rl_results.sh steps       # return vs K for flow euler/midpoint and DDPM/DDIM (fig:locomotion_diffusion_step_comparison)
+#   bash tools/rl_results.sh ddimeps     # the DDIM (eps) column of "steps" again with ADM's from_x1 convention (the default now)
 #   bash tools/rl_results.sh speed       # ms per plan vs K at batch 20 and the speedup at equal return (fig:locomotion_time_comparison)
 #   bash tools/rl_results.sh plan        # the plan figure (fig:hopper_traj)
 #   bash tools/rl_results.sh diffusion_v # the baseline trained with v-prediction (8k steps) at K = 5, 20, 200
@@ -63,6 +64,12 @@ case "${1:-guidance}" in
     $PY tools/plot_rl_steps.py results/rl/hopper_medium_steps_flow$SUF.json results/rl/hopper_medium_steps_diffusion_v$SUF.json results/rl/hopper_medium_steps_diffusion_v_ddim$SUF.json \
       results/rl/hopper_medium_steps_diffusion$SUF.json --out results/rl/hopper_medium_steps$SUF.png
     ;;
+  ddimeps)  # DDIM-eps with from_x1 (ADM; the default since the image baseline showed raw breaking guided sampling)
+    R=${STEPS_REPLAN:-4}
+    $GF evaluate --task rl --ckpt "$(run hopper_medium_diffusion)" --episodes "$EP" --rtg 0.8 --guidance "${W_DIFF:-2.0}" \
+      --steps "${K:-1,2,5,10,20,50,100,200}" --solver ddim --noise-std 1.0 --replan-every "$R" --clip-x1 5 --ddim-eps from_x1 \
+      --out results/rl/hopper_medium_steps_diffusion$SUF --resume
+    ;;
   diffusion_v)  # the baseline with v-prediction instead of eps (the parametrisation fix of the image baseline)
     [ -f runs/d4rl/hopper_medium_diffusion_v_cpu/checkpoints/last.ckpt ] || $GF fit -c configs/d4rl/hopper_medium_diffusion_cpu.yaml \
       --model.init_args.prediction v --trainer.default_root_dir runs/d4rl/hopper_medium_diffusion_v_cpu
@@ -98,5 +105,5 @@ case "${1:-guidance}" in
     $PY tools/plot_plan.py --ckpt "$(run hopper_medium_flow)" --data data/d4rl/hopper-medium-s0.hdf5 \
       --rtg 0.8 --guidance 3.0 --out results/rl/hopper_plan.png
     ;;
-  *) echo "usage: $0 data|train|seeds|guidance|steps|speed|plan|rtgnoise|diffusion_v" >&2; exit 2 ;;
+  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v" >&2; exit 2 ;;
 esac

@@ -28,8 +28,8 @@ import torch
 from lightning.pytorch import LightningDataModule
 
 from gf.checkpoint import read_checkpoint, trusted
-from gf.parsing import add_precision_argument, guidance_list, int_list
-from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
+from gf.parsing import add_diffusion_sampling_arguments, add_precision_argument, guidance_list, int_list
+from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule, override_sampling
 from gf.distributed import broadcast_from_rank0, current
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
@@ -89,19 +89,6 @@ def budgets_of(solver: str, args) -> list[int]:
     return [max(1, n // stages_of(solver)) for n in args.nfe]
 
 
-def clip_value(text: str) -> float | str:
-    """``--clip-x1``: a positive bound, or ``none`` (no clipping)."""
-    if text.strip().lower() == "none":
-        return "none"
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
-    return value
-
-
 class ImageTask(Task):
     description = "FID / domain FD / class agreement of class-conditional image checkpoints over guidance x NFE."
 
@@ -128,13 +115,7 @@ class ImageTask(Task):
         parser.add_argument("--seed", type=int, default=0)
         parser.add_argument("--batch-size", type=int, default=250)
         parser.add_argument("--device", default=None)
-        parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
-                            help="diffusion checkpoints: the noise a ddim step keeps after clipping x1_hat (raw: the "
-                                 "net's, as diffusers; from_x1: re-derived from the clipped x1_hat, as ADM; default: "
-                                 "the checkpoint's ddim_eps)")
-        parser.add_argument("--clip-x1", type=clip_value, default=None,
-                            help="diffusion checkpoints: clip x1_hat to [-C, C] in ddpm/ddim steps, or 'none' for no "
-                                 "clipping (default: the checkpoint's clip_x1)")
+        add_diffusion_sampling_arguments(parser)
         add_precision_argument(parser)
         parser.add_argument("--out", default="results/image_eval", help="output prefix")
         parser.add_argument("--resume", action="store_true",
@@ -203,11 +184,7 @@ class ImageTask(Task):
 
     def _evaluate_checkpoint(self, ckpt: Path, solvers, metrics, extractors, args) -> None:
         module = load_module(ckpt, device=self.ctx.resolve_device(args.device), precision=args.precision)
-        if isinstance(module, DiffusionModule):
-            if args.ddim_eps is not None:
-                module.ddim_eps = args.ddim_eps
-            if args.clip_x1 is not None:
-                module.clip_x1 = None if args.clip_x1 == "none" else args.clip_x1
+        override_sampling(module, args.ddim_eps, args.clip_x1)  # flows have neither: a mixed --ckpt list is fine
         method = method_name(module)
         dm = load_datamodule(ckpt)
         dm.setup()

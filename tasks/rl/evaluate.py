@@ -33,9 +33,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule
+from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule, override_sampling
 from gf.distributed import DistContext, broadcast_from_rank0, current, gather_ordered, split_indices
-from gf.parsing import add_precision_argument, float_list, guidance_list, int_list, str_list
+from gf.parsing import (add_diffusion_sampling_arguments, add_precision_argument, float_list, guidance_list, int_list,
+                        str_list)
 from gf.results import format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint
 from gf.schedules import guidance_label
@@ -203,12 +204,7 @@ class RLTask(Task):
                             help="std nu of the starting noise N(0, nu^2 I) (the paper sweeps 0.1, 1)")
         parser.add_argument("--temperature", type=float_list, default=None,
                             help="ddpm: noise scale of ancestral steps (the paper sweeps 0.1, 0.25, 0.5; default 0.5)")
-        parser.add_argument("--clip-x1", type=float, default=None,
-                            help="diffusion: clip the predicted plan x1_hat to [-C, C] in ddpm/ddim steps (default: "
-                                 "the checkpoint's clip_x1; Decision Diffuser clips to its data range)")
-        parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
-                            help="diffusion: the noise a ddim step keeps after clipping x1_hat (raw: the net's, as "
-                                 "diffusers; from_x1: re-derived, as ADM; default: the checkpoint's, from_x1 if unset)")
+        add_diffusion_sampling_arguments(parser)  # Decision Diffuser clips x1_hat to its data range
         parser.add_argument("--replan-every", type=int, default=1, help="plan every k env steps (paper: 1)")
         parser.add_argument("--warm-start", type=float, default=None,
                             help="flow time t_w in (0, 1): start replans from the previous plan noised to t_w")
@@ -244,14 +240,7 @@ class RLTask(Task):
         if refs is None:
             raise SystemExit(f"gf evaluate --task rl: no {args.ref_scores} reference scores for {env_id}")
         is_diff = isinstance(module, DiffusionModule)
-        if args.clip_x1 is not None:
-            if not is_diff:
-                raise ValueError("--clip-x1 applies to diffusion checkpoints; this one is a flow")
-            module.clip_x1 = float(args.clip_x1)
-        if args.ddim_eps is not None:
-            if not is_diff:
-                raise ValueError("--ddim-eps applies to diffusion checkpoints; this one is a flow")
-            module.ddim_eps = args.ddim_eps
+        override_sampling(module, args.ddim_eps, args.clip_x1, strict=True)
         data_raw = dataset_return(meta)
         data_norm = (data_raw - refs[0]) / (refs[1] - refs[0])
         out = Path(args.out)
