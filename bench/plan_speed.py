@@ -46,21 +46,21 @@ def build(kind: str, dim: int, mults, horizon: int, d: int):
 
 def speedups(returns_paths: list[str], ms: dict) -> list[dict]:
     rows = [r for path in returns_paths for r in json.loads(Path(path).read_text())]
-    by = {}
+    by = {}  # (kind, solver, DDIM convention): the two conventions reach a level at different K
     for r in rows:
-        key = ("diffusion" if r["method"] == "diffusion" else "flow", r["solver"])
-        by.setdefault(key, []).append(r)
-    ddpm = sorted(by.get(("diffusion", "ddpm"), []), key=lambda r: r["steps"])
+        eps = r.get("ddim_eps") if r["solver"] == "ddim" else None
+        by.setdefault(("diffusion" if r["method"] == "diffusion" else "flow", r["solver"], eps), []).append(r)
+    ddpm = sorted(by.get(("diffusion", "ddpm", None), []), key=lambda r: r["steps"])
     if not ddpm:
         return []
     level = ddpm[-1]["normalized_return_mean"] - ddpm[-1]["normalized_return_se"]
     out = []
     k_ref = next((r["steps"] for r in ddpm if r["normalized_return_mean"] >= level), None)
-    for key, rs in by.items():
+    for (kind, solver, eps), rs in by.items():
         rs = sorted(rs, key=lambda r: r["steps"])
         k = next((r["steps"] for r in rs if r["normalized_return_mean"] >= level), None)
-        t, t_ref = ms.get((key, k)), ms.get((("diffusion", "ddpm"), k_ref))
-        out.append({"method": key[0], "solver": key[1], "level": level, "steps_to_level": k,
+        t, t_ref = ms.get(((kind, solver), k)), ms.get((("diffusion", "ddpm"), k_ref))  # a plan's time: by solver
+        out.append({"method": kind, "solver": solver, "ddim_eps": eps, "level": level, "steps_to_level": k,
                     "ms_per_plan": t, "ddpm_steps_to_level": k_ref, "ddpm_ms_per_plan": t_ref,
                     "speedup_vs_ddpm": (t_ref / t) if (t and t_ref) else None})
     return out

@@ -207,7 +207,6 @@ class DiffusionModule(GuidedFlowModule):
         return ODESolution(x=x, nfe=steps, t=grid if return_trajectory else None, trajectory=traj)
 
 
-
 def override_sampling(module: GuidedFlowModule, ddim_eps: str | None = None, clip_x1: float | str | None = None,
                       strict: bool = False) -> bool:
     """Replace a loaded diffusion checkpoint's DDIM convention and ``x1_hat`` clipping (``--ddim-eps``,

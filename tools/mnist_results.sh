@@ -12,7 +12,7 @@
 #   bash tools/mnist_results.sh fid        # headline Inception FID: 4,500 samples vs the 4,500 training digits
 #   bash tools/mnist_results.sh fidsweep   # sweep-sized FID (1,000 samples vs the 4,500 digits) over w
 #   bash tools/mnist_results.sh fidschedules # that FID for constant vs interval guidance at NFE 10 and 20
-#   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell)
+#   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell; FID_N=1000: sweep size)
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
 # the cells already computed (delete the .json to recompute). Outputs go to results/.
 set -euo pipefail
@@ -122,14 +122,16 @@ case "${1:-sweep}" in
     done
     ;;
   fidnoise)
-    # FID's sampling noise: seeds 0-2 of the generated set at one headline cell (seed 0 is the headline row)
+    # FID's sampling noise: seeds 0-2 of the generated set at one headline cell (seed 0 is the headline row);
+    # FID_N=1000 does it for the sweep-sized FID (rows in its table)
     m=${FID_METHOD:-fmot}
+    n=${FID_N:-4500}
     case $m in ddpm*) sv=ddim ;; *) sv=midpoint ;; esac
     CK=$(final "$m")
     for seed in 0 1 2; do
       $GF evaluate --task image --ckpt "$CK" --solver "$sv" --guidance "${FID_W:-1}" --nfe 20 \
-        --num-samples 4500 --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --seed "$seed" \
-        --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid4500 --resume
+        --num-samples "$n" --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --seed "$seed" \
+        --precision "${FID_PRECISION:-bf16}" --out "results/mnist_fid$n" --resume
     done
     ;;
   *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise" >&2; exit 2 ;;
