@@ -29,7 +29,7 @@ from gf.nets import TemporalUNet
 from gf.parsing import int_list
 from gf.paths import CosineDiffusionScheduler
 from gf.plotting import _mpl
-from gf.results import format_table, write_table
+from gf.results import ddim_convention, format_table, write_table
 from tasks.rl.module import DiffusionPlanner, FlowPlanner, first_state_known
 from timing import median_time  # bench/timing.py (the script's directory is on sys.path)
 
@@ -48,8 +48,8 @@ def speedups(returns_paths: list[str], ms: dict) -> list[dict]:
     rows = [r for path in returns_paths for r in json.loads(Path(path).read_text())]
     by = {}  # (kind, solver, DDIM convention): the two conventions reach a level at different K
     for r in rows:
-        eps = r.get("ddim_eps") if r["solver"] == "ddim" else None
-        by.setdefault(("diffusion" if r["method"] == "diffusion" else "flow", r["solver"], eps), []).append(r)
+        kind = "diffusion" if r["method"] == "diffusion" else "flow"
+        by.setdefault((kind, r["solver"], ddim_convention(r)), []).append(r)
     ddpm = sorted(by.get(("diffusion", "ddpm", None), []), key=lambda r: r["steps"])
     if not ddpm:
         return []

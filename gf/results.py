@@ -8,6 +8,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 
+def ddim_convention(row: dict[str, Any]) -> str | None:
+    """The DDIM convention that made a result row's samples (``ddim_eps``: ``raw`` or ``from_x1``) for a ``ddim``
+    row, else ``None``: the two conventions sample differently, so tables and plots keep them apart."""
+    return row.get("ddim_eps") if row.get("solver") == "ddim" else None
+
+
 def write_table(rows: Sequence[dict[str, Any]], prefix: str | Path) -> tuple[Path, Path]:
     """Write ``rows`` to ``{prefix}.csv`` and ``{prefix}.json``; returns both paths."""
     if not rows:

@@ -64,3 +64,14 @@ _rl_spec.loader.exec_module(prs)
 ])
 def test_rl_steps_line_per_ddim_convention(row, name):
     assert prs.line_name(row) == name
+
+
+@pytest.mark.parametrize("row, conv", [
+    ({"solver": "ddim", "ddim_eps": "raw"}, "raw"), ({"solver": "ddim", "ddim_eps": "from_x1"}, "from_x1"),
+    ({"solver": "ddpm", "ddim_eps": "raw"}, None),  # ancestral steps have no DDIM convention
+    ({"solver": "midpoint"}, None), ({"solver": "ddim"}, None),  # a row from before ddim_eps was recorded
+])
+def test_ddim_convention(row, conv):
+    from gf.results import ddim_convention
+
+    assert ddim_convention(row) == conv

@@ -16,6 +16,10 @@ import re
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gf.results import ddim_convention  # noqa: E402  (torch-free)
+
 
 def step_of(row: dict) -> int:
     if row.get("step") is not None:
@@ -34,7 +38,8 @@ def curves(rows: list[dict], metric: str) -> dict[tuple, list[tuple[int, float]]
         if metric not in r:
             raise KeyError(f"row for {r.get('checkpoint')} has no {metric!r}; columns: {sorted(r)}")
         # a DDIM row's convention (ddim_eps: raw or from_x1) changes its samples: its own line
-        solver = f"{r['solver']}, {r['ddim_eps']}" if r["solver"] == "ddim" and r.get("ddim_eps") else r["solver"]
+        eps = ddim_convention(r)
+        solver = f"{r['solver']}, {eps}" if eps else r["solver"]
         key = (r["method"], solver, r["nfe"], r["guidance"])
         out.setdefault(key, []).append((step_of(r), float(r[metric])))
     return {k: sorted(v) for k, v in sorted(out.items(), key=lambda kv: tuple(map(str, kv[0])))}

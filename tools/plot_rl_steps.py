@@ -18,13 +18,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gf.plotting import _mpl  # noqa: E402
+from gf.results import ddim_convention  # noqa: E402
 
 
 def line_name(row: dict) -> str:
     """``"{run} {solver}"``, and a ``ddim`` row's ``ddim_eps`` (its two conventions sample differently)."""
     run = Path(row["checkpoint"]).parent.parent.name if "checkpoints" in row["checkpoint"] else row["method"]
-    eps = f" {row['ddim_eps']}" if row["solver"] == "ddim" and row.get("ddim_eps") else ""
-    return f"{run} {row['solver']}{eps}"
+    eps = ddim_convention(row)
+    return f"{run} {row['solver']}" + (f" {eps}" if eps else "")
 
 
 def main(argv=None) -> None:

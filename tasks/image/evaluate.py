@@ -31,7 +31,7 @@ from gf.checkpoint import read_checkpoint, trusted
 from gf.parsing import add_diffusion_sampling_arguments, add_precision_argument, guidance_list, int_list
 from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule, override_sampling
 from gf.distributed import broadcast_from_rank0, current
-from gf.results import format_table, write_table
+from gf.results import ddim_convention, format_table, write_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.schedules import guidance_label
 from gf.solvers import FIXED_STEP_SOLVERS
@@ -173,10 +173,7 @@ class ImageTask(Task):
 
     def _cached(self, ckpt, module, solver, steps, guidance, n, seed, metrics) -> list[dict] | None:
         """Rows of an earlier run (``--resume``) covering every weight and metric of this cell, else ``None``."""
-        proto = {"checkpoint": str(ckpt), "step": module.checkpoint_step, "solver": solver, "steps": steps,
-                 "num_samples": n, "seed": seed, "precision": module.sample_precision}
-        if isinstance(module, DiffusionModule):
-            proto.update(ddim_eps=module.ddim_eps, clip_x1=module.clip_x1)
+        proto = cell_fields(ckpt, module, solver, steps, n, seed)
         found = [self.done.get(cell_key({**proto, "guidance": guidance_label(w)})) for w in guidance]
         if all(r is not None and all(m in r for m in metrics) for r in found):
             return found
@@ -213,13 +210,9 @@ class ImageTask(Task):
                 if res is None:  # not rank 0: its batches went to rank 0
                     continue
                 for i, w in enumerate(res.guidance):
-                    row = {"method": method, "solver": solver, "steps": steps, "nfe": res.nfe[i], "guidance": w,
-                           "num_samples": int(labels.numel()), "seed": args.seed, "checkpoint": str(ckpt),
-                           "step": module.checkpoint_step,
-                           "precision": module.sample_precision,
+                    row = {"method": method, "nfe": res.nfe[i], "guidance": w,
+                           **cell_fields(ckpt, module, solver, steps, int(labels.numel()), args.seed),
                            "reference": f"{dataset}[:{real.shape[0]}]"}
-                    if isinstance(module, DiffusionModule):
-                        row.update(prediction=module.prediction, ddim_eps=module.ddim_eps, clip_x1=module.clip_x1)
                     for name, ext in extractors.items():
                         mu, sigma, n, _ = refs[name]
                         row[name] = frechet_distance(ext, (mu, sigma, n), res.samples[i])
@@ -233,6 +226,16 @@ class ImageTask(Task):
                     print(format_table([row], ["method", "solver", "steps", "nfe", "guidance"]
                                        + [m for m in METRICS if m in row]), flush=True)
                 self._checkpoint_table(args)
+
+
+def cell_fields(ckpt, module, solver: str, steps: int, n: int, seed: int) -> dict:
+    """A cell's row fields besides its weight (the ones :func:`cell_key` reads): checkpoint, training step, solver,
+    steps, sample count, seed, precision, and a diffusion checkpoint's prediction, DDIM convention and clipping."""
+    fields = {"solver": solver, "steps": steps, "num_samples": n, "seed": seed, "checkpoint": str(ckpt),
+              "step": module.checkpoint_step, "precision": module.sample_precision}
+    if isinstance(module, DiffusionModule):
+        fields.update(prediction=module.prediction, ddim_eps=module.ddim_eps, clip_x1=module.clip_x1)
+    return fields
 
 
 def cell_key(row: dict, seed: bool = True) -> tuple:
@@ -258,7 +261,7 @@ def series(row: dict) -> tuple:
     """A plotted series: method, solver and training step, and a diffusion sampler's clipping (``clip_x1``) and a
     DDIM row's convention (``ddim_eps``), which change its samples."""
     diffusion = row["solver"] in DIFFUSION_SAMPLERS
-    return (row["method"], row["solver"], row.get("ddim_eps") if row["solver"] == "ddim" else None,
+    return (row["method"], row["solver"], ddim_convention(row),
             (row.get("clip_x1") or "none") if diffusion else None, row.get("step"))
 
 

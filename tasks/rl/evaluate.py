@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gf.diffusion import DIFFUSION_SAMPLERS, DiffusionModule, override_sampling
+from gf.diffusion import DIFFUSION_SAMPLERS, override_sampling
 from gf.distributed import DistContext, broadcast_from_rank0, current, gather_ordered, split_indices
 from gf.parsing import (add_diffusion_sampling_arguments, add_precision_argument, float_list, guidance_list, int_list,
                         str_list)
@@ -239,8 +239,7 @@ class RLTask(Task):
         refs = reference_scores(meta, args.ref_scores)
         if refs is None:
             raise SystemExit(f"gf evaluate --task rl: no {args.ref_scores} reference scores for {env_id}")
-        is_diff = isinstance(module, DiffusionModule)
-        override_sampling(module, args.ddim_eps, args.clip_x1, strict=True)
+        is_diff = override_sampling(module, args.ddim_eps, args.clip_x1, strict=True)  # a DiffusionModule?
         data_raw = dataset_return(meta)
         data_norm = (data_raw - refs[0]) / (refs[1] - refs[0])
         out = Path(args.out)
