@@ -38,6 +38,15 @@ trainer:
         every_n_train_steps: 20000
         save_top_k: -1
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+    - class_path: tasks.image.callbacks.FIDCallback  # val/fid: 1,000 samples vs 10,000 training images (EMA)
+      init_args:
+        every_n_steps: 50000
+        num_samples: 1000
+        guidance: [1.0, 1.5]
+        solver: ddim
+        steps: 20  # NFE 20
+        ref_num: 10000  # the reference statistics are computed once, cached in default_root_dir/fid_refs
+        weights: ema
 model:
   class_path: gf.diffusion.DiffusionModule
   init_args:

@@ -18,6 +18,7 @@ from lightning.pytorch import LightningDataModule
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from datamodules.loaders import RandomFlip, SeededAugmentation, train_loader
+from datamodules.reference import batched_images, check_split, file_fingerprint
 
 TRAIN_FILES = tuple(f"train_data_batch_{i}.npz" for i in range(1, 11))
 VAL_FILE = "val_data.npz"
@@ -124,3 +125,31 @@ class ImageNet64DataModule(LightningDataModule):
 
     def test_dataloader(self) -> DataLoader:
         return self.val_dataloader()
+
+    # --- reference images for evaluation (gf.evaluation.data.ReferenceImages) -------------------------------------
+    def _files(self, split: str) -> list[Path]:
+        check_split(split, type(self).__name__)
+        names = self.train_files if split == "train" else [self.val_file]
+        missing = [f for f in names if not (self.root / f).is_file()]
+        if missing:
+            raise FileNotFoundError(missing_files_message(self.root, missing, names))
+        return [self.root / f for f in names]
+
+    def reference_images(self, split: str = "train", n: int | None = None, batch_size: int = 250):
+        """Batches of the first ``n`` images (in [-1, 1], unflipped) of ``split``, in file order: the files are read
+        one at a time (one training file is about 1.5 GB of uint8), never the whole data set."""
+
+        files = self._files(split)  # checked now, not at the first batch
+
+        def blocks():
+            for path in files:
+                images, labels = read_npz_batch(path, self.image_size)
+                for i in range(0, images.shape[0], batch_size):
+                    x = torch.from_numpy(images[i : i + batch_size]).float() / 127.5 - 1.0
+                    yield x, torch.from_numpy(labels[i : i + batch_size])
+                del images, labels
+
+        return batched_images(blocks(), n, batch_size)
+
+    def reference_fingerprint(self, split: str = "train", n: int | None = None) -> str:
+        return file_fingerprint(f"{self.dataset_name}-{split}", self._files(split))

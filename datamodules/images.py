@@ -14,6 +14,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, TensorDataset
 
 from datamodules.loaders import SeededAugmentation, train_loader
+from datamodules.reference import batched_images, check_split, tensor_fingerprint
 
 
 class FlipDataset(SeededAugmentation, Dataset):
@@ -82,6 +83,22 @@ class InMemoryImageDataModule(LightningDataModule):
         """Shuffled by ``seed`` and resumable mid-epoch (:func:`datamodules.loaders.train_loader`)."""
         return train_loader(FlipDataset(self.train_x, self.train_y, self.flip), batch_size=self.batch_size,
                             seed=self.seed, num_workers=self.num_workers)
+
+    # --- reference images for evaluation (gf.evaluation.data.ReferenceImages) -------------------------------------
+    def _split(self, split: str) -> tuple[Tensor, Tensor]:
+        check_split(split, type(self).__name__)
+        self.setup()
+        return (self.train_x, self.train_y) if split == "train" else (self.val_x, self.val_y)
+
+    def reference_images(self, split: str = "train", n: int | None = None, batch_size: int = 250):
+        """Batches of the first ``n`` images (in [-1, 1]) and labels of ``split`` (the shuffled train/val split)."""
+        x, y = self._split(split)
+        return batched_images([(x, y)], n, batch_size)
+
+    def reference_fingerprint(self, split: str = "train", n: int | None = None) -> str:
+        x, _ = self._split(split)
+        name = getattr(self, "dataset_name", type(self).__name__)
+        return tensor_fingerprint(f"{name}-{split}", x[:n] if n is not None else x)
 
     def val_dataloader(self) -> DataLoader:
         return DataLoader(TensorDataset(self.val_x, self.val_y), batch_size=self.batch_size,

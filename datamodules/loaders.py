@@ -21,7 +21,6 @@ map-style datasets:
 
 from __future__ import annotations
 
-import hashlib
 import os
 from typing import Any, Iterator
 
@@ -29,14 +28,10 @@ import torch
 from torch.utils.data import Dataset, RandomSampler
 from torchdata.stateful_dataloader import StatefulDataLoader
 
-__all__ = ["EpochShuffleSampler", "ResumableDataLoader", "RandomFlip", "SeededAugmentation", "mix_seed",
+from gf.seeds import AUGMENT, SHUFFLE, derive_seed
+
+__all__ = ["EpochShuffleSampler", "ResumableDataLoader", "RandomFlip", "SeededAugmentation",
            "shuffle_seed", "train_loader"]
-
-
-def mix_seed(*parts: Any) -> int:
-    """A 63-bit seed from ``parts`` (blake2b of their ``repr``s): unrelated streams for nearby inputs."""
-    key = ":".join(repr(p) for p in parts).encode()
-    return int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") % 2**63
 
 
 def shuffle_seed(seed: int | None) -> int:
@@ -84,7 +79,7 @@ class EpochShuffleSampler(RandomSampler):
         self.epoch = int(epoch)
 
     def permutation(self, epoch: int) -> list[int]:
-        g = torch.Generator().manual_seed(mix_seed("gf-shuffle", self.seed, int(epoch)))
+        g = torch.Generator().manual_seed(derive_seed(SHUFFLE, int(self.seed), int(epoch)))
         return torch.randperm(len(self.data_source), generator=g).tolist()
 
     def __iter__(self) -> _EpochPermutation:
@@ -177,7 +172,7 @@ class SeededAugmentation:
         return int(held[0]) if held is not None else 0
 
     def aug_generator(self, index: int) -> torch.Generator:
-        return torch.Generator().manual_seed(mix_seed("gf-augment", self.aug_seed, self.aug_epoch, int(index)))
+        return torch.Generator().manual_seed(derive_seed(AUGMENT, int(self.aug_seed), self.aug_epoch, int(index)))
 
 
 class RandomFlip(SeededAugmentation, Dataset):

@@ -445,3 +445,38 @@ class ShardImageDataModule(LightningDataModule):
         if self.val_shards is None:
             return []
         return self.loader(self.val_shards, train=False)
+
+    # --- reference images for evaluation (gf.evaluation.data.ReferenceImages) -------------------------------------
+    def _urls(self, split: str) -> list[str]:
+        from datamodules.reference import check_split
+
+        check_split(split, type(self).__name__)
+        pattern = self.shards if split == "train" else self.val_shards
+        if pattern is None:
+            raise ValueError(f"{type(self).__name__}: no val_shards, so there is no 'val' split to take reference "
+                             "images from; use --ref-split train")
+        return shard_urls(pattern)
+
+    def reference_images(self, split: str = "train", n: int | None = None, batch_size: int = 250):
+        """Batches of the first ``n`` images (in [-1, 1], unflipped) of ``split``: the shards read in order, one
+        sample at a time."""
+        from datamodules.reference import batched_images
+
+        urls = self._urls(split)  # checked now, not at the first batch
+
+        def items():
+            for url in urls:
+                for sample in read_shard(url):
+                    yield decode_sample(sample, self.channels, self.image_size, flip=False)
+
+        return batched_images(items(), n, batch_size)
+
+    def reference_fingerprint(self, split: str = "train", n: int | None = None) -> str:
+        from datamodules.reference import file_fingerprint
+
+        urls = self._urls(split)
+        if not all(_is_local(u) for u in urls):  # remote shards: their names are all we can see without reading them
+            import hashlib
+
+            return f"{self.dataset_name}-{split}-" + hashlib.sha1("|".join(urls).encode()).hexdigest()[:12]
+        return file_fingerprint(f"{self.dataset_name}-{split}", urls)

@@ -27,7 +27,7 @@ import torch
 
 __all__ = [
     "TRUST_ENV", "CheckpointError", "CheckpointNotFoundError", "trusted", "resolve_checkpoint", "read_checkpoint",
-    "check_state_dict",
+    "check_state_dict", "import_class",
 ]
 
 TRUST_ENV = "GF_TRUST_CHECKPOINT"
@@ -168,3 +168,18 @@ def check_state_dict(found: Mapping[str, Any], expected: Mapping[str, Any], sour
     where = f"checkpoint {source}" if source is not None else "the checkpoint"
     raise CheckpointError(f"{where} is of another model or shape: {'; '.join(parts)}; "
                           "load it with the config it was trained with")
+
+
+def import_class(path: str, base: type, source: Any, what: str) -> type:
+    """The class at ``path`` (``package.module.Name``), which must subclass ``base``; one-line errors naming the
+    checkpoint ``source`` and ``what`` class it records."""
+    import importlib
+
+    module_name, _, name = path.rpartition(".")
+    try:
+        target = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError) as e:
+        raise ImportError(f"{source}: cannot import the {what} class {path!r} it was saved with: {e}") from e
+    if not (isinstance(target, type) and issubclass(target, base)):
+        raise TypeError(f"{source} holds a {path}, which is not a {base.__name__}")
+    return target

@@ -42,8 +42,7 @@ from gf.distributed import distributed_context
 from gf.errors import reporting_errors
 from gf.hardware import check_hardware
 from gf.module import GuidedFlowModule
-from gf.parsing import (OneLineArgumentParser, add_precision_argument, guidance_list, int_list, positive_int,
-                        solver_name)
+from gf.parsing import OneLineArgumentParser, int_list, positive_int
 
 __all__ = ["GFCLI", "main", "sample_main", "evaluate_main"]
 
@@ -123,22 +122,17 @@ class GFCLI(LightningCLI):
 
 
 def sample_parser() -> argparse.ArgumentParser:
-    p = OneLineArgumentParser(prog="gf sample", description="Sample a checkpoint at several guidance weights.")
-    p.add_argument("--ckpt", required=True, help="checkpoint written by gf fit, or its directory (newest last*.ckpt)")
-    p.add_argument("--guidance", type=guidance_list, default=[1.0, 2.0, 3.0, 4.0],
-                   help="comma-separated guidance weights w (w=1: unguided; default 1,2,3,4) or schedules "
-                        "(interval:W:T_LO:T_HI guides only for t in [T_LO, T_HI]; linear:W0:W1 ramps; see gf.schedules)")
-    p.add_argument("--steps", type=positive_int, default=None, help="solver steps (default: the module's sample_steps)")
-    p.add_argument("--solver", type=solver_name, default=None, help="euler|midpoint|heun|rk4|dopri5|... (diffusion: also ddpm|ddim)")
+    from gf.evaluation.arguments import add_eval_arguments, add_sampler_arguments
+
+    p = OneLineArgumentParser(
+        prog="gf sample", description="Sample a checkpoint at several guidance weights (a .pt/.npz file and a PNG). "
+        "gf sample --task NAME --help shows a task's own sampler (tts: --text \"...\" -> a wav).")
+    add_eval_arguments(p, resume=False, out_help="samples file, .pt or .npz (default: next to the checkpoint)")
+    add_sampler_arguments(p, guidance_default=[1.0, 2.0, 3.0, 4.0], guidance_help="; default 1,2,3,4")
     p.add_argument("--num-samples", type=positive_int, default=1000, help="samples per condition value (default 1000)")
     p.add_argument("--cond", type=int_list, default=None,
-                   help="class labels to sample (default: every class of a class-conditional net)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise-std", type=float, default=1.0, help="std of the starting noise (low temperature < 1)")
+                   help="comma-separated class labels to sample (default: every class of a class-conditional net)")
     p.add_argument("--batch-size", type=positive_int, default=1024)
-    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
-    add_precision_argument(p)
-    p.add_argument("--out", default=None, help="samples file, .pt or .npz (default: next to the checkpoint)")
     p.add_argument("--png", default=None, help="figure path (default: the samples file with .png)")
     p.add_argument(TRUST_FLAG, action="store_true",
                    help="load a checkpoint that holds arbitrary pickled Python objects (torch.load "
@@ -195,35 +189,30 @@ def sample_main(argv: Sequence[str]) -> dict:
 def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     import torch
 
+    from gf.evaluation.arguments import sampling_specs
     from gf.plotting import plot_samples
     from gf.sampling import class_conditions, load_module, resolve_checkpoint, sample_sweep, save_samples
-    from gf.solvers import check_method
 
     ckpt = resolve_checkpoint(args.ckpt)
-    module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None,
-                         precision=args.precision)
-    if args.solver is not None:  # ddpm/ddim need a diffusion checkpoint
-        try:
-            check_method(args.solver, getattr(module, "extra_solvers", ()))
-        except ValueError as e:
-            raise ValueError(f"--solver {args.solver}: {ckpt} holds a {type(module).__name__}: {e}") from None
+    module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None)
+    specs = sampling_specs(args, module, announce=ctx.is_main)
+    if len(specs) != 1:
+        raise ValueError(f"gf sample takes one sampler setting (one --solver, --steps/--nfe, --temperature, "
+                         f"--noise-std); these give {len(specs)}: sweep them with gf evaluate --task NAME")
     labels = args.cond
     if labels is None:
         n_cls = class_conditions(module)
         labels = list(range(n_cls)) if n_cls is not None else None
     cond = torch.tensor(labels).repeat_interleave(args.num_samples) if labels is not None else None
-    result = sample_sweep(
-        module, args.guidance, cond, num_samples=args.num_samples, steps=args.steps, solver=args.solver,
-        seed=args.seed, noise_std=args.noise_std, batch_size=args.batch_size, progress="gf sample", dist=ctx,
-    )
+    result = sample_sweep(module, args.guidance, cond, num_samples=args.num_samples, spec=specs[0],
+                          batch_size=args.batch_size, progress="gf sample", dist=ctx)
     if result is None:  # not rank 0: rank 0 has every batch and writes the files
         return {}
     result.meta["checkpoint"] = str(ckpt)
-    result.meta["precision"] = module.sample_precision
     out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + "_samples.pt")
     save_samples(result, out)
     png = Path(args.png) if args.png else out.with_suffix(".png")
-    title = f"{type(module).__name__}, {result.meta['solver']} {result.meta['steps']} steps"
+    title = f"{type(module).__name__}, {specs[0].describe().rsplit(' w=', 1)[0]}"
     plot_samples(result.samples, result.guidance, result.cond, png, nfe=result.nfe, title=title)
     summary = {"samples": str(out), "png": str(png), "guidance": result.guidance, "nfe": result.nfe, **result.meta}
     print(json.dumps(summary))

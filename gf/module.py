@@ -10,7 +10,10 @@ Training (``algo:training``, the CFM loss ``e:cfm_loss``)::
 
 Sampling (``algo:sampling_general``, ``algo:sampling_rl``) integrates the guided field
 ``(1 - w) u(x) + w u(x | y)`` (``w = 1``: unguided) from ``x0 ~ N(0, noise_std^2 I)`` at
-``t = 0`` to ``t = 1`` with :func:`gf.solvers.odeint`; ``known`` holds coordinates fixed.
+``t = 0`` to ``t = 1`` with :func:`gf.solvers.odeint`, or steps on the path with the predicted data and noise
+(``ancestral``/``ddpm``, ``ddim``, ``sde``: :mod:`gf.stochastic`); ``known`` holds coordinates fixed. How to
+sample is a :class:`gf.evaluation.SampleSpec` passed per call (``sample(cond, spec=...)``); the module's
+``sample_*`` arguments are only its defaults (:meth:`GuidedFlowModule.default_spec`).
 
 EMA: add Lightning's ``EMAWeightAveraging`` callback (see ``configs/``). It swaps the
 averaged weights in for validation, copies them in when training ends, and writes
@@ -28,7 +31,6 @@ A non-finite loss stops training with an error naming the step and the batch, or
 from __future__ import annotations
 
 import functools
-import importlib
 import inspect
 import os
 import warnings
@@ -40,14 +42,18 @@ from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 
-from gf.checkpoint import check_state_dict, read_checkpoint, resolve_checkpoint, trusted
+from gf.checkpoint import check_state_dict, import_class, read_checkpoint, resolve_checkpoint, trusted
+from gf.evaluation.data import datamodule_state
+from gf.evaluation.spec import SampleSpec
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
 from gf.precision import check_precision, sampling_autocast
 from gf.schedules import GuidanceSchedule, parse_guidance
-from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_method, check_steps, odeint
-from gf.step_rng import seed_torch, step_seed
+from gf.seeds import seed_torch, step_seed
+from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_steps, odeint
+from gf.stochastic import Denoised, check_solver, path_step, sample_path
+from gf.time_sampling import loss_weight, parse_time_sampler
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
 
@@ -167,14 +173,7 @@ def _recorded_class(checkpoint_path: Any, cls: type, trust: bool | None = None) 
     path = (ckpt.get("hyper_parameters") or {}).get("_class_path")
     if not path:
         return cls
-    module_name, _, name = path.rpartition(".")
-    try:
-        target = getattr(importlib.import_module(module_name), name)
-    except (ImportError, AttributeError) as e:
-        raise ImportError(f"{checkpoint_path}: cannot import the module class {path!r} it was saved with: {e}") from e
-    if not (isinstance(target, type) and issubclass(target, cls)):
-        raise TypeError(f"{checkpoint_path} holds a {path}, which is not a {cls.__name__}")
-    return target
+    return import_class(path, cls, checkpoint_path, "module")
 
 
 class GuidedFlowModule(LightningModule):
@@ -200,10 +199,12 @@ class GuidedFlowModule(LightningModule):
             ``load_from_checkpoint(path, compile=False)`` loads one uncompiled.
         sample_precision: ``"32"`` or ``"bf16"``: the network's forwards in :meth:`sample` under bf16 autocast
             (:mod:`gf.precision`; the solver state stays fp32). Training precision is ``trainer.precision``.
+        train_time: the distribution of training times: ``"uniform"`` (the paper's ``U[0, 1]``),
+            ``"logit_normal:M:S"`` or ``"knots:cosine:T"`` (a cosine DDPM's noise levels on this path);
+            :mod:`gf.time_sampling`. A discrete-time scheduler always trains on its own knots.
+        loss_weighting: ``"none"`` (the paper's) or ``"v"`` (the velocity error weighted into v-prediction's loss;
+            :func:`gf.time_sampling.loss_weight`).
     """
-
-    #: samplers this class has beyond :data:`gf.solvers.METHODS` (``DiffusionModule``: ddpm, ddim)
-    extra_solvers: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -219,13 +220,15 @@ class GuidedFlowModule(LightningModule):
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
         sample_precision: str = "32",
+        train_time: str = "uniform",
+        loss_weighting: str = "none",
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
             raise ValueError(f"p_uncond must be in [0, 1], got {p_uncond}")
         check_mode(nonfinite)
         try:  # a misspelled solver or a step count of 0 fails here, not at the first sample
-            check_method(sample_solver, self.extra_solvers)
+            check_solver(sample_solver)
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} sample_solver: {e}") from None
         check_steps(sample_steps, f"{type(self).__name__} sample_steps")
@@ -239,6 +242,12 @@ class GuidedFlowModule(LightningModule):
             net.compile(**(compile if isinstance(compile, dict) else {}))
         self.scheduler = scheduler if scheduler is not None else CondOTScheduler()
         self.path = AffineGaussianPath(self.scheduler)
+        try:
+            self.time_sampler = parse_time_sampler(train_time, self.scheduler)
+            loss_weight(self.scheduler(torch.tensor(0.5)), loss_weighting)
+        except ValueError as e:
+            raise ValueError(f"{type(self).__name__} {e}") from None
+        self.loss_weighting = loss_weighting
         self.p_uncond = float(p_uncond)
         self.optimizer_factory = _detached_factory(optimizer)
         self.lr_scheduler_factory = _detached_factory(lr_scheduler)
@@ -258,6 +267,10 @@ class GuidedFlowModule(LightningModule):
         # the optimizer step a loaded checkpoint was saved at (``checkpoint["global_step"]``; None if not loaded):
         # evaluation tables record it, since a path such as last.ckpt names different weights as training goes on
         self.checkpoint_step: int | None = None
+        # the state_dict of the DataModule this module was trained on (its data facts: an RL normalizer, a TTS phone
+        # set), taken at the start of fit or from the checkpoint Lightning saved it in (gf.evaluation.data)
+        self.data_state: Any = None
+        self.data_class: str | None = None
 
     # --- hyper-parameters: enough to rebuild the module from a checkpoint alone -------------------------------
 
@@ -341,7 +354,7 @@ class GuidedFlowModule(LightningModule):
         if getattr(self.scheduler, "discrete", False):
             t = self.scheduler.train_times(b, device=x1.device, dtype=x1.dtype, generator=generator)
         else:
-            t = torch.rand(b, device=x1.device, dtype=x1.dtype, generator=generator)
+            t = self.time_sampler.sample(b, device=x1.device, dtype=x1.dtype, generator=generator)
         x0 = torch.randn(x1.shape, device=x1.device, dtype=x1.dtype, generator=generator)
         null_mask = sample_null_mask(b, self.p_uncond, device=x1.device, generator=generator)
         ps = self.path.sample(x0=x0, x1=x1, t=t)
@@ -359,6 +372,10 @@ class GuidedFlowModule(LightningModule):
         """``mean ||pred - target||^2`` (velocity regression here) over the coordinates not in ``known`` and in
         ``loss_mask`` (all when both are ``None``)."""
         err = (pred - self.regression_target(ps)) ** 2
+        weight = loss_weight(self.path.coefficients(ps.t, err), self.loss_weighting) if self.loss_weighting != "none" \
+            else None
+        if weight is not None:  # per sample, broadcast over its coordinates
+            err = err * weight
         if known is None and loss_mask is None:
             return torch.mean(err)
         free = torch.ones((), dtype=torch.bool, device=err.device)
@@ -509,9 +526,19 @@ class GuidedFlowModule(LightningModule):
 
         return super().optimizer_step(epoch, batch_idx, optimizer, optimizer_closure)
 
+    def on_fit_start(self) -> None:
+        """Take the DataModule's data facts (its ``state_dict``, which Lightning also saves in every checkpoint) and
+        its class path; subclasses that override this hook call ``super().on_fit_start()``."""
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None:
+            self.data_class = f"{type(dm).__module__}.{type(dm).__qualname__}"
+            self.data_state = dm.state_dict() or None
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["gf_data_shape"] = list(self.data_shape) if self.data_shape is not None else None
         checkpoint["gf_train_state"] = {"nonfinite_skipped": self.nonfinite_skipped, "rng_seed": self.rng_seed}
+        if self.data_class is not None:  # where Lightning's copy of the DataModule state is (gf.evaluation.data)
+            checkpoint["gf_datamodule"] = self.data_class
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # a checkpoint of another model or shape: one line naming the keys, before load_state_dict's traceback
@@ -527,12 +554,68 @@ class GuidedFlowModule(LightningModule):
         self._rng_seed_loaded = state.get("rng_seed")
         step = checkpoint.get("global_step")
         self.checkpoint_step = int(step) if step is not None else None
+        if "state_dict" in checkpoint:  # a whole checkpoint (not hooks called by hand on a part of one)
+            from gf.evaluation.data import datamodule_class_path
+
+            self.data_class = datamodule_class_path(checkpoint)
+            self.data_state = datamodule_state(checkpoint)
+
+    def evaluated_tensors(self) -> dict[str, Any]:
+        """The tensors that make this module's results (hashed into every result row's ``weights_sha256``,
+        :func:`gf.evaluation.provenance`): the state dict; subclasses add what else they sample or act with."""
+        return self.state_dict()
 
     # --- sampling ----------------------------------------------------------------------------------------------
+
+    def default_spec(self) -> SampleSpec:
+        """How this module samples when a call says nothing else: its ``sample_*`` arguments (the checkpoint's)."""
+        return SampleSpec(solver=self.sample_solver, steps=self.sample_steps, guidance=self.sample_guidance,
+                          precision=self.sample_precision)
+
+    def resolve_spec(self, spec: SampleSpec | None = None, **changes: Any) -> SampleSpec:
+        """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``."""
+        spec = self.default_spec() if spec is None else spec
+        if not isinstance(spec, SampleSpec):
+            raise TypeError(f"spec must be a gf.evaluation.SampleSpec, got {type(spec).__name__}")
+        given = {k: v for k, v in changes.items() if v is not None}
+        return spec.replace(**given) if given else spec
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
         """The guided velocity ``(1 - w) u(x) + w u(x | y)`` (one batched forward)."""
         return guided_velocity(self.net, t, x, cond, guidance)
+
+    def denoiser(self, cond: Any, spec: SampleSpec):
+        """``(t, x) -> Denoised(x1_hat, eps_hat)`` from the guided velocity (Lemma 1, exact on Gaussian paths), with
+        ``x1_hat`` clipped to ``[-clip_x1, clip_x1]`` when the spec says so (``eps_hat`` then re-derived from it
+        with ``ddim_eps="from_x1"``). One call is one evaluation of the guided field."""
+        guidance, clip, from_x1 = spec.guidance, spec.clip_x1, spec.ddim_eps == "from_x1"
+
+        def denoise(t: Tensor, x: Tensor) -> Denoised:
+            u = self.velocity(t, x, cond, guidance)
+            x1, eps = self.path.velocity_to_x1(u, x, t), self.path.velocity_to_epsilon(u, x, t)
+            return _clipped(self.path, Denoised(x1, eps), x, t, clip, from_x1)
+
+        return denoise
+
+    def time_grid(self, spec: SampleSpec, like: Tensor, t_grid: Tensor | Sequence[float] | None = None) -> Tensor | None:
+        """The flow times a solve visits: ``t_grid`` when given; for the path samplers on a discrete-time schedule
+        (:class:`gf.paths.DiscreteScheduler`) ``steps`` of its trained steps, evenly respaced; else ``None`` (the
+        ODE solvers' uniform grid of ``steps`` steps) for ODE methods, a uniform grid for the path samplers."""
+        if t_grid is not None:
+            grid = torch.as_tensor(t_grid, dtype=like.dtype, device=like.device)
+            if spec.is_path_sampler and (grid.ndim != 1 or grid.numel() < 2 or not bool((grid[1:] > grid[:-1]).all())):
+                raise ValueError(f"t_grid for {spec.solver} must be a strictly increasing 1-D sequence of >= 2 times")
+            return grid
+        if not spec.is_path_sampler:
+            return None
+        if getattr(self.scheduler, "discrete", False):  # the trained diffusion steps, respaced to `steps`
+            knots = self.scheduler.num_timesteps
+            if spec.steps > knots:
+                raise ValueError(f"{spec.solver} steps={spec.steps}, but the model was trained on {knots} diffusion "
+                                 f"steps ({type(self.scheduler).__name__}(num_timesteps={knots})); give steps in "
+                                 f"1..{knots}")
+            return self.scheduler.grid(spec.steps, device=like.device, dtype=like.dtype)
+        return torch.linspace(0.0, 1.0, spec.steps + 1, dtype=like.dtype, device=like.device)
 
     def _noise(self, cond: Any, num_samples: int | None, shape: Sequence[int] | None, noise_std: float,
                generator: torch.Generator | None) -> Tensor:
@@ -553,53 +636,91 @@ class GuidedFlowModule(LightningModule):
         guidance: float | Tensor | str | GuidanceSchedule | None = None,
         steps: int | None = None,
         solver: str | None = None,
-        noise_std: float = 1.0,
+        noise_std: float | None = None,
         known: Known | tuple[Tensor, Tensor] | None = None,
         num_samples: int | None = None,
         shape: Sequence[int] | None = None,
         generator: torch.Generator | None = None,
         x0: Tensor | None = None,
         t_grid: Tensor | Sequence[float] | None = None,
-        atol: float = 1e-5,
-        rtol: float = 1e-5,
+        atol: float | None = None,
+        rtol: float | None = None,
         return_trajectory: bool = False,
         return_solution: bool = False,
         precision: str | None = None,
+        spec: SampleSpec | None = None,
     ) -> Tensor | ODESolution:
-        """Sample ``x1`` by integrating the guided field from ``x0 ~ N(0, noise_std^2 I)`` (``w = 1``: unguided).
+        """Sample ``x1`` from ``x0 ~ N(0, noise_std^2 I)`` as ``spec`` says (``w = 1``: unguided).
+
+        ``spec`` (a :class:`gf.evaluation.SampleSpec`; default :meth:`default_spec`) gives the solver, steps,
+        guidance, precision, starting-noise std and the path samplers' options; ``guidance``, ``steps``,
+        ``solver``, ``noise_std``, ``precision``, ``atol`` and ``rtol`` given here replace its fields for this call.
+        Nothing is stored on the module but ``last_nfe``.
 
         ``guidance`` is a weight, a per-sample ``(B,)`` tensor, a :class:`gf.schedules.GuidanceSchedule` or a
         spec string such as ``"interval:2.0:0.2:0.8"`` (:func:`gf.schedules.parse_guidance`).
 
         ``cond`` is a batch of conditions (one sample each) or ``None`` (unconditional, give ``num_samples``).
-        ``solver`` is any :data:`gf.solvers.METHODS`; adaptive ones ignore ``steps``; ``t_grid`` replaces the
-        uniform grid. ``known`` (a :class:`gf.solvers.Known` or ``(mask, values)``) holds coordinates fixed.
-        The NFE used is stored in ``self.last_nfe``; ``return_solution=True`` returns the whole
-        :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``). ``precision``
-        (default ``sample_precision``): ``"32"``, or ``"bf16"`` autocast for the network (:mod:`gf.precision`).
+        ``solver`` is any of :data:`gf.stochastic.SOLVERS`: an ODE method (adaptive ones ignore ``steps``) or a path
+        sampler (``ancestral``/``ddpm``, ``ddim``, ``sde``), whose injected noise comes from ``generator``;
+        ``t_grid`` replaces the grid. ``known`` (a :class:`gf.solvers.Known` or ``(mask, values)``) holds
+        coordinates fixed. The NFE used is stored in ``self.last_nfe``; ``return_solution=True`` returns the whole
+        :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``). ``precision``:
+        ``"32"``, or ``"bf16"`` autocast for the network (:mod:`gf.precision`).
 
         The solve runs under ``torch.inference_mode`` (no autograd bookkeeping per operator: 3 % of a batch-1
         U-Net forward, ``bench/sampler_overhead.py``); the results are copied out of it once, so they are
         ordinary tensors that can be modified in place or enter autograd.
         """
-        guidance = self.sample_guidance if guidance is None else parse_guidance(guidance)
-        solver = self.sample_solver if solver is None else solver
-        steps = self.sample_steps if steps is None else steps
-        precision = self.sample_precision if precision is None else check_precision(precision)
+        spec = self.resolve_spec(spec, guidance=None if guidance is None else _guidance_field(guidance), steps=steps,
+                                 solver=solver, noise_std=noise_std, precision=precision, atol=atol, rtol=rtol)
+        if isinstance(guidance, Tensor) and guidance.ndim > 0:  # per-sample weights: not a spec field
+            spec = _PerSample(spec, guidance)
         with torch.inference_mode():
             if x0 is None:
-                x0 = self._noise(cond, num_samples, shape, noise_std, generator)
-            with sampling_autocast(precision, x0.device):
-                sol = self._integrate(
-                    x0, cond, guidance, steps=steps, solver=solver, generator=generator, t_grid=t_grid,
-                    known=known, atol=atol, rtol=rtol, return_trajectory=return_trajectory,
-                )
+                x0 = self._noise(cond, num_samples, shape, spec.noise_std, generator)
+            with sampling_autocast(spec.precision, x0.device):
+                sol = self._integrate(x0, cond, spec, generator=generator, t_grid=t_grid, known=known,
+                                      return_trajectory=return_trajectory)
         sol = ODESolution(*(_out_of_inference(v) for v in (sol.x, sol.nfe, sol.t, sol.trajectory)))
         self.last_nfe = sol.nfe
         return sol if return_solution else sol.x
 
-    def _integrate(self, x0, cond, guidance, *, steps, solver, generator, **ode) -> ODESolution:
-        """Solve the sampling ODE; ``ode`` are :func:`gf.solvers.odeint` options (``generator``: for subclasses)."""
-        fixed_grid = solver in ADAPTIVE_METHODS or ode.get("t_grid") is not None
-        return odeint(lambda t, x: self.velocity(t, x, cond, guidance), x0, method=solver,
-                      steps=None if fixed_grid else steps, **ode)
+    def _integrate(self, x0: Tensor, cond: Any, spec: SampleSpec, *, generator: torch.Generator | None,
+                   t_grid=None, known=None, return_trajectory: bool = False) -> ODESolution:
+        """Solve with ``spec``: the ODE of the guided field, or a path sampler on :meth:`time_grid`."""
+        grid = self.time_grid(spec, x0, t_grid)
+        guidance = spec.guidance
+        if not spec.is_path_sampler:
+            fixed_grid = spec.solver in ADAPTIVE_METHODS or grid is not None
+            return odeint(lambda t, x: self.velocity(t, x, cond, guidance), x0, method=spec.solver,
+                          steps=None if fixed_grid else spec.steps, t_grid=grid, known=known, atol=spec.atol,
+                          rtol=spec.rtol, return_trajectory=return_trajectory)
+        step = path_step(spec.solver, spec.temperature, spec.sde_diffusion, spec.sde_norm, spec.sde_last_step)
+        return sample_path(step, self.denoiser(cond, spec), self.scheduler, x0, grid,
+                           known=Known.of(known, x0), generator=generator, return_trajectory=return_trajectory)
+
+
+def _guidance_field(guidance: Any) -> Any:
+    """A ``sample(guidance=...)`` argument as a spec field (a per-sample tensor is carried beside the spec)."""
+    if isinstance(guidance, Tensor) and guidance.ndim > 0:
+        return 1.0
+    return parse_guidance(guidance)
+
+
+class _PerSample:
+    """A spec whose guidance is a per-sample ``(B,)`` tensor (which a frozen, hashable spec does not hold)."""
+
+    def __init__(self, spec: SampleSpec, weights: Tensor) -> None:
+        self._spec, self.guidance = spec, parse_guidance(weights)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._spec, name)
+
+
+def _clipped(path, d: Denoised, x: Tensor, t, clip: float | None, from_x1: bool) -> Denoised:
+    """``d`` with ``x1`` clipped to ``[-clip, clip]`` (and ``eps`` re-derived from it when ``from_x1``)."""
+    if clip is None:
+        return d
+    x1 = d.x1.clamp(-clip, clip)
+    return Denoised(x1, path.x1_to_epsilon(x1, x, t) if from_x1 else d.eps)

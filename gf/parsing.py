@@ -8,12 +8,10 @@ from __future__ import annotations
 
 import argparse
 
-from gf.precision import SAMPLE_PRECISIONS
 from gf.schedules import parse_guidance
 
 __all__ = ["OneLineArgumentParser", "positive_int", "float_list", "int_list", "positive_int_list", "solver_name",
-           "str_list", "guidance_value", "guidance_list", "clip_value", "add_precision_argument",
-           "add_diffusion_sampling_arguments"]
+           "solver_list", "str_list", "guidance_value", "guidance_list", "clip_value"]
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -61,16 +59,21 @@ def positive_int_list(text: str) -> list[int]:
 
 
 def solver_name(text: str) -> str:
-    """A sampler name: one of :data:`gf.solvers.METHODS`, or ``ddpm``/``ddim`` (diffusion checkpoints)."""
-    from gf.diffusion import DIFFUSION_SAMPLERS
-    from gf.solvers import METHODS
+    """A sampler name: one of :data:`gf.stochastic.SOLVERS` (the ODE methods and the path samplers)."""
+    from gf.stochastic import SOLVERS
 
-    if text not in METHODS + DIFFUSION_SAMPLERS:
-        raise argparse.ArgumentTypeError(
-            f"unknown solver {text!r}; known solvers: {', '.join(METHODS)} (diffusion checkpoints also "
-            f"{', '.join(DIFFUSION_SAMPLERS)})"
-        )
+    text = text.strip()
+    if text not in SOLVERS:
+        raise argparse.ArgumentTypeError(f"unknown solver {text!r}; known solvers: {', '.join(SOLVERS)}")
     return text
+
+
+def solver_list(text: str) -> list[str]:
+    """``"euler,sde"`` -> ``["euler", "sde"]``, each a known sampler (:func:`solver_name`)."""
+    names = [solver_name(v) for v in text.split(",") if v.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected comma-separated solver names, got {text!r}")
+    return names
 
 
 def str_list(text: str) -> list[str]:
@@ -105,22 +108,3 @@ def clip_value(text: str) -> float | str:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
     return value
-
-
-def add_diffusion_sampling_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--ddim-eps raw|from_x1`` and ``--clip-x1 C|none``: a diffusion checkpoint's DDIM convention and clipping
-    of the predicted data ``x1_hat``, applied with :func:`gf.diffusion.override_sampling`."""
-    parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
-                        help="diffusion checkpoints: the noise a ddim step keeps after clipping x1_hat (raw: the "
-                             "net's, as diffusers; from_x1: re-derived from the clipped x1_hat, as ADM; default: "
-                             "the checkpoint's ddim_eps)")
-    parser.add_argument("--clip-x1", type=clip_value, default=None,
-                        help="diffusion checkpoints: clip x1_hat to [-C, C] in ddpm/ddim steps, or 'none' for no "
-                             "clipping (default: the checkpoint's clip_x1)")
-
-
-def add_precision_argument(parser: argparse.ArgumentParser) -> None:
-    """``--precision 32|bf16``: the network's forwards while sampling (:mod:`gf.precision`)."""
-    parser.add_argument("--precision", choices=SAMPLE_PRECISIONS, default=None,
-                        help="sampling precision: 32, or bf16 autocast for the network (the solver stays fp32); "
-                             "default: the checkpoint's sample_precision")

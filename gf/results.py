@@ -14,6 +14,18 @@ def ddim_convention(row: dict[str, Any]) -> str | None:
     return row.get("ddim_eps") if row.get("solver") == "ddim" else None
 
 
+#: the fields that make a row's samples (what a sweep varies and what its weights are): rows that agree on all of
+#: them but the seed are repeats of one cell (the spread of its sampling noise)
+IDENTITY_FIELDS = ("weights_sha256", "checkpoint", "step", "method", "num_samples", "reference", "solver", "steps",
+                   "guidance", "seed", "precision", "noise_std", "temperature", "clip_x1", "ddim_eps", "sde_diffusion",
+                   "sde_norm", "sde_last_step", "atol", "rtol")
+
+
+def row_identity(row: dict[str, Any], ignore: Sequence[str] = ()) -> tuple:
+    """The values of :data:`IDENTITY_FIELDS` in ``row`` (``None`` where absent), without the ``ignore`` d ones."""
+    return tuple(str(row.get(k)) for k in IDENTITY_FIELDS if k not in ignore)
+
+
 def write_table(rows: Sequence[dict[str, Any]], prefix: str | Path) -> tuple[Path, Path]:
     """Write ``rows`` to ``{prefix}.csv`` and ``{prefix}.json``; returns both paths."""
     if not rows:

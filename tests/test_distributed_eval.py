@@ -127,6 +127,8 @@ RL = dict(env_id="Hopper-v5", episodes=3, seed=5, max_episode_steps=4, envs=1, p
 
 
 def _rank(rank, world, port, out, with_rl):
+    from gf.evaluation import SampleSpec
+
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
@@ -148,7 +150,8 @@ def _rank(rank, world, port, out, with_rl):
             from tasks.rl.evaluate import evaluate_settings
             from tasks.rl.planner import PlanSettings
 
-            result["rl"] = evaluate_settings(tiny_hopper_planner(), PlanSettings(guidance=2.0, steps=2), dist=ctx, **RL)
+            result["rl"] = evaluate_settings(tiny_hopper_planner(), PlanSettings(SampleSpec(guidance=2.0, steps=2)),
+                                             dist=ctx, **RL)
     assert not torch.distributed.is_initialized()  # destroyed at exit
     torch.save(result, f"{out}.{rank}")
 
@@ -158,8 +161,6 @@ def test_two_gloo_ranks_equal_one_process(tmp_path):
     """Two spawned gloo ranks: split, gather, broadcast, a DDPM sweep, a domain FD on rank 0 alone and rollouts."""
     import torch.multiprocessing as mp
 
-    from gf.sampling import sample_sweep
-
     try:
         import gymnasium  # noqa: F401
         import mujoco  # noqa: F401
@@ -168,6 +169,17 @@ def test_two_gloo_ranks_equal_one_process(tmp_path):
         with_rl = False
     out = tmp_path / "rank"
     mp.spawn(_rank, args=(2, free_port(), str(out), with_rl), nprocs=2, join=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the ranks: a matrix product's sums may be split differently on more threads
+    try:
+        _compare_with_one_process(out, with_rl)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _compare_with_one_process(out, with_rl):
+    from gf.sampling import sample_sweep
+
     r0, r1 = torch.load(f"{out}.0", weights_only=False), torch.load(f"{out}.1", weights_only=False)
     assert r0["ordered"] == [f"r{i % 2}:{i}" for i in range(10)] and r1["ordered"] is None
     assert r0["by_rank"] == [0, 1] and r1["by_rank"] is None
@@ -181,10 +193,11 @@ def test_two_gloo_ranks_equal_one_process(tmp_path):
     assert not torch.equal(one.samples[:, 0], one.samples[:, 2])  # batches have their own noise
     assert r0["fd"] == domain_fd(one.samples[1]) and "fd" not in r1
     if with_rl:
+        from gf.evaluation import SampleSpec
         from tasks.rl.evaluate import evaluate_settings
         from tasks.rl.planner import PlanSettings
 
-        ref = evaluate_settings(tiny_hopper_planner(), PlanSettings(guidance=2.0, steps=2), **RL)
+        ref = evaluate_settings(tiny_hopper_planner(), PlanSettings(SampleSpec(guidance=2.0, steps=2)), **RL)
         assert r1["rl"] is None
         for key in ("returns", "lengths"):
             assert r0["rl"][key].tolist() == ref[key].tolist()
@@ -192,30 +205,34 @@ def test_two_gloo_ranks_equal_one_process(tmp_path):
 
 
 def test_sweep_batches_do_not_depend_on_each_other():
-    """Each batch's result is a function of the seed and its index: sampling more samples leaves the first
-    batches as they were (the old sequential generator also did; what changes is that a batch no longer
-    depends on which batches ran before it on the same generator)."""
-    from gf.sampling import batch_seed, sample_sweep
+    """Each batch's result is a function of the seed and its index (the one seed rule, gf.seeds): its starting noise
+    is its samples' slice of the root stream, its injected noise its own stream; batches sampled one at a time and
+    out of order are the sweep's, and sample i's noise does not depend on the batch size."""
+    from gf.sampling import RootNoise, sample_sweep
+    from gf.seeds import eval_seed
 
     m = tiny_diffusion()
     kw = {k: v for k, v in SWEEP.items() if k != "guidance"}
     full = sample_sweep(m, [2.0], LABELS, **kw).samples[0]
-    assert batch_seed(3, 0) == 4  # batch 0 keeps the seed of the single generator of earlier versions
     alone = {}
     for b in (3, 1):  # batches one at a time, out of order, each with its own seed
         lo = 2 * b
-        gen = torch.Generator().manual_seed(batch_seed(3, b))
-        x0 = torch.randn((7, 1, 16, 16), generator=torch.Generator().manual_seed(3))[lo:lo + 2]
+        gen = torch.Generator().manual_seed(eval_seed(3, "sampler", b))
+        x0 = torch.randn((7, 1, 16, 16), generator=torch.Generator().manual_seed(3))[lo:lo + 2]  # the root stream
         alone[b] = m.sample(cond=LABELS[lo:lo + 2], guidance=2.0, steps=2, solver="ddpm", x0=x0, generator=gen)
     assert torch.equal(alone[1], full[2:4]) and torch.equal(alone[3], full[6:7])
+    noise = RootNoise(3, (1, 16, 16), block_values=256 * 3)  # blocks of 3 samples
+    parts = torch.cat([noise.take(0, 2), noise.take(2, 4), noise.take(6, 1)])
+    assert torch.equal(parts, torch.randn((7, 1, 16, 16), generator=torch.Generator().manual_seed(3)))
+    flow = sample_sweep(m, [1.0], LABELS, **{**kw, "solver": "ddim"}).samples[0]
+    assert torch.equal(flow, sample_sweep(m, [1.0], LABELS, **{**kw, "solver": "ddim", "batch_size": 3}).samples[0])
 
 
 def test_episode_chunks():
-    from tasks.rl.evaluate import chunk_seed, episode_chunks
+    from tasks.rl.evaluate import episode_chunks
 
     assert episode_chunks(5, None) == [(0, 5)] and episode_chunks(5, 9) == [(0, 5)]
     assert episode_chunks(5, 2) == [(0, 2), (2, 2), (4, 1)]
-    assert chunk_seed(7, 0) == 7 and chunk_seed(7, 1) != chunk_seed(7, 2)
     with pytest.raises(ValueError, match="--envs must be >= 1, got 0"):
         episode_chunks(5, 0)
     with pytest.raises(ValueError, match="--episodes must be >= 1, got 0"):
@@ -367,7 +384,7 @@ def test_torchrun_rl_returns_equal_one_process(rl_run, tmp_path):
         "evaluate", "--task", "rl", "--ckpt", rl_run, "--episodes", 3, "--envs", 1, "--max-episode-steps", 6,
         "--guidance", "1,2", "--steps", 2, "--no-progress", "--out", d / "eval"])
     a, b = (json.loads((d / "eval.json").read_text()) for d in (one, two))
-    assert len(a) == 2 and all(r["envs"] == 1 and len(r["raw_returns"].split()) == 3 for r in a)
+    assert len(a) == 2 and all(r["envs"] == 1 and len(r["raw_returns"]) == 3 for r in a)
     same_rows(a, b)
     assert a[0]["raw_return_mean"] != a[1]["raw_return_mean"]  # the comparison is not of constants
 

@@ -138,13 +138,13 @@ def test_unknown_solver_lists_the_known_ones():
     from gf.nets import MLPVelocityNet
 
     net = MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1)
-    with pytest.raises(ValueError, match="GuidedFlowModule sample_solver: unknown ODE method 'rk99'; known solvers: "
+    with pytest.raises(ValueError, match="GuidedFlowModule sample_solver: unknown solver 'rk99'; known solvers: "
                                          "euler, midpoint, heun, rk4, dopri5"):
         GuidedFlowModule(net, sample_solver="rk99")
     with pytest.raises(ValueError, match="GuidedFlowModule sample_steps must be an integer >= 1, got 0"):
         GuidedFlowModule(net, sample_steps=0)
     module = DiffusionModule(net, sample_solver="ddim")
-    with pytest.raises(ValueError, match="unknown solver 'rk99'; known solvers: ddpm, ddim, euler"):
+    with pytest.raises(ValueError, match="unknown solver 'rk99'; known solvers: euler, .*, ancestral, ddpm, ddim, sde"):
         module.sample(cond=torch.zeros(2, dtype=torch.long), shape=(2,), solver="rk99")
 
 
@@ -349,7 +349,7 @@ data:
 @pytest.mark.slow
 @pytest.mark.parametrize("option, message", [
     (["--guidance", "nan"], "argument --guidance: guidance weight 'nan' must be a finite number"),
-    (["--steps", "0"], "argument --steps: expected an integer >= 1, got 0"),
+    (["--steps", "0"], "argument --steps: expected comma-separated integers >= 1, got '0'"),
     (["--solver", "rk99"], "argument --solver: unknown solver 'rk99'; known solvers: euler, midpoint"),
 ])
 def test_cli_sample_options_out_of_range(tmp_path, option, message):
@@ -366,7 +366,7 @@ def test_cli_config_values_out_of_range(tmp_path):
            "finite number" in line and "Union" not in line
     line = error_line(gf("fit", "-c", cfg, "--model.init_args.sample_solver", "rk99", "--trainer.max_steps", 1,
                          cwd=tmp_path), "gf fit", alone=False)
-    assert "sample_solver: unknown ODE method 'rk99'; known solvers: euler" in line and "Union" not in line
+    assert "sample_solver: unknown solver 'rk99'; known solvers: euler" in line and "Union" not in line
     line = error_line(gf("fit", "-c", cfg, "--data.init_args.std", "-1", cwd=tmp_path), "gf fit", alone=False)
     assert line.startswith("gf fit: data (datamodules.toy2d.Toy2DMixtureDataModule): std must be > 0, got -1.0")
 

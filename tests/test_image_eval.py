@@ -54,19 +54,42 @@ def test_frechet_distance_matches_closed_form(digits):
     assert same < fd / 5  # same distribution scores far lower than a shifted one
 
 
-def test_reference_stats_are_cached(digits, tmp_path):
+def test_reference_stats_are_streamed_and_cached(digits, tmp_path):
     ext = StandIn()
-    mu, sigma, n, path = reference_stats(ext, digits.train_x[:300], "digits", tmp_path)
-    assert path.is_file() and n == 300 and "digits_standin_n300" in path.name
+    mu, sigma, n = reference_stats(ext, digits, "train", 300, tmp_path, batch_size=64, progress=False)
+    (path,) = tmp_path.glob("*.npz")
+    assert n == 300 and path.name.startswith("sklearn_digits8-train-") and path.name.endswith("_standin_n300.npz")
+    ref_mu, ref_sigma = feature_stats(ext, digits.train_x[:300])  # one pass over the images held in memory
+    assert np.allclose(mu, ref_mu) and np.allclose(sigma, ref_sigma)
 
     class Exploding(StandIn):
         def forward(self, x):
             raise AssertionError("the cache must be used")
 
-    mu2, sigma2, _, path2 = reference_stats(Exploding(), digits.train_x[:300], "digits", tmp_path)
-    assert path2 == path and np.array_equal(mu, mu2) and np.array_equal(sigma, sigma2)
-    _, _, _, other = reference_stats(ext, digits.train_x[1:301], "digits", tmp_path)
-    assert other != path  # another reference subset gets its own entry
+    mu2, sigma2, _ = reference_stats(Exploding(), digits, "train", 300, tmp_path, progress=False)
+    assert np.array_equal(mu, mu2) and np.array_equal(sigma, sigma2)
+    reference_stats(ext, digits, "val", 100, tmp_path, progress=False)
+    reference_stats(ext, digits, "train", 200, tmp_path, progress=False)
+    assert len(list(tmp_path.glob("*.npz"))) == 3  # another split or count gets its own entry
+
+
+def test_reference_statistics_files_in_published_formats(digits, tmp_path):
+    from tasks.image.metrics import read_stats_file
+
+    ext = StandIn()
+    mu, sigma = feature_stats(ext, digits.train_x[:200])
+    np.savez(tmp_path / "pytorch_fid.npz", mu=mu, sigma=sigma)  # pytorch-fid --save-stats, ADM's reference batches
+    got_mu, got_sigma, n = read_stats_file(tmp_path / "pytorch_fid.npz", ext)
+    assert np.array_equal(got_mu, mu) and np.array_equal(got_sigma, sigma) and n == 0
+    images = np.round((digits.train_x[:200].permute(0, 2, 3, 1).numpy() + 1) * 127.5).astype(np.uint8)
+    np.savez(tmp_path / "adm_batch.npz", arr_0=images)  # ADM's image batches: uint8 N x H x W x C
+    img_mu, _, n = read_stats_file(tmp_path / "adm_batch.npz", ext, progress=False)
+    assert n == 200 and np.allclose(img_mu, mu, atol=0.02)  # the same images, quantised to uint8
+    np.savez(tmp_path / "bad.npz", features=mu)
+    with pytest.raises(KeyError, match="'mu' and 'sigma'"):
+        read_stats_file(tmp_path / "bad.npz", ext)
+    with pytest.raises(ValueError, match="6-d statistics, but standin has 8 features"):
+        read_stats_file(tmp_path / "pytorch_fid.npz", type("Wide", (StandIn,), {"num_features": 8})())
 
 
 def test_classifier_and_class_agreement(digits, tmp_path):
@@ -120,9 +143,14 @@ trainer:
         guidance: [1.0, 2.0]
         every_n_steps: 0
         steps: 2
-        fd_classifier: {clf}
-        fd_samples: 20
-        fd_ref_num: 100
+    - class_path: tasks.image.callbacks.FIDCallback
+      init_args:
+        every_n_steps: 0
+        at_end: true
+        classifier: {clf}
+        num_samples: 20
+        ref_num: 100
+        steps: 2
 model:
   class_path: {model}
   init_args:
@@ -163,28 +191,36 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
                             for n in (2, 4) for w in (1.0, 2.0)])
     for r in rows:
         assert r["fd"] >= 0 and 0 <= r["agreement"] <= 1 and r["num_samples"] == 20
-        assert r["fd_extractor"] == "classifier:clf.pt" and r["reference"].startswith("sklearn_digits8-train[:100]")
+        assert r["fd_extractor"] == "classifier:clf.pt" and r["reference"].startswith("sklearn_digits8-train-")
+        assert r["reference"].endswith("[:100]") and r["weights_sha256"] and r["class"].endswith("Module")
         assert r["steps"] == (r["nfe"] // 2 if r["solver"] == "midpoint" else r["nfe"])
     assert (tmp_path / "eval_fd_vs_w.png").is_file() and (tmp_path / "eval_pareto.png").is_file()
-    assert list((tmp_path / "refs").glob("sklearn_digits8-train_classifier-clf.pt_n100_*.npz"))
+    assert list((tmp_path / "refs").glob("sklearn_digits8-train-*_classifier-clf.pt_n100.npz"))
     # --resume keeps computed cells and adds only the missing ones (here: guidance 3)
-    gf("evaluate", "--task", "image", "--ckpt", ckpts[0], "--guidance", "1,2,3", "--nfe", "2,4", "--solver",
-       "midpoint", "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf, "--ref-num", 100,
-       "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
+    args = ("evaluate", "--task", "image", "--ckpt", ckpts[0], "--guidance", "1,2,3", "--nfe", "2,4", "--solver",
+            "midpoint", "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf, "--ref-num", 100,
+            "--ref-cache", tmp_path / "refs", "--out", out, "--resume")
+    gf(*args, cwd=tmp_path)
     again = json.loads(out.with_name("eval.json").read_text())
     assert len(again) == len(rows) + 2
-    old = {(r["checkpoint"], r["solver"], r["steps"], r["guidance"]): r["fd"] for r in rows}
-    assert all(old[(r["checkpoint"], r["solver"], r["steps"], r["guidance"])] == r["fd"] for r in again
-               if (r["checkpoint"], r["solver"], r["steps"], r["guidance"]) in old)
+    old = {r["cell_key"]: r["fd"] for r in rows}
+    assert all(old[r["cell_key"]] == r["fd"] for r in again if r["cell_key"] in old)
     assert {r["step"] for r in again} == {30}  # the checkpoint's global_step (max_steps of TINY_CONFIG)
-    # a run that trained on behind the same path (last.ckpt) holds new weights: rows of another step are not reused
+    # weights retrained at the same path and step are new weights: --resume recomputes their rows
+    last = tmp_path / "fm" / "checkpoints" / "last.ckpt"
+    state = torch.load(last, weights_only=False)
+    name = next(k for k in state["state_dict"] if k.endswith("weight"))
+    state["state_dict"][name] = state["state_dict"][name] + 0.05
+    torch.save(state, last)
+    gf(*args, cwd=tmp_path)
+    fresh = json.loads(out.with_name("eval.json").read_text())
+    fm_rows = [r for r in fresh if r["method"] == "FM-OT"]
+    assert len(fm_rows) == 2 * 6 and len({r["weights_sha256"] for r in fm_rows}) == 2  # both weights' rows kept
+    before = {(r["solver"], r["steps"], r["guidance"]): r["fd"] for r in again if r["method"] == "FM-OT"}
+    old_sha = next(r["weights_sha256"] for r in rows if r["method"] == "FM-OT")
+    new = [r for r in fm_rows if r["weights_sha256"] != old_sha]
+    assert len(new) == 6 and all(r["fd"] != before[(r["solver"], r["steps"], r["guidance"])] for r in new)
     table = out.with_name("eval.json")
-    table.write_text(json.dumps([dict(r, step=20, fd=-1.0) for r in again if r["method"] == "FM-OT"]))
-    gf("evaluate", "--task", "image", "--ckpt", ckpts[0], "--guidance", "1", "--nfe", "2", "--solver", "midpoint",
-       "--num-samples", 20, "--metrics", "fd,agreement", "--classifier", clf, "--ref-num", 100,
-       "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
-    fresh = [r for r in json.loads(table.read_text()) if r["step"] == 30]
-    assert len(fresh) == 1 and fresh[0]["fd"] >= 0 and fresh[0]["nfe"] == 2 and fresh[0]["guidance"] == 1.0
     # --ddim-eps picks the DDIM convention of a diffusion checkpoint, and a cell of the other convention is new
     dd = ckpts[1].split("@")[0]
     for conv in ("from_x1", "raw", "from_x1"):
@@ -196,9 +232,9 @@ def test_evaluate_image_end_to_end(tmp_path, digits):
         gf("evaluate", "--task", "image", "--ckpt", dd, "--guidance", "2", "--nfe", "2", "--solver", "ddim",
            "--ddim-eps", "raw", "--clip-x1", clip, "--num-samples", 20, "--metrics", "agreement", "--classifier", clf, "--ref-num", 100,
            "--ref-cache", tmp_path / "refs", "--out", out, "--resume", cwd=tmp_path)
-    ddim = [r for r in json.loads(table.read_text()) if r["solver"] == "ddim"]
+    ddim = [r for r in json.loads(table.read_text()) if r["solver"] == "ddim" and r["guidance"] == 2.0 and r["nfe"] == 2]
+    # the first run's (from_x1, unclipped) cell was reused, not computed again
     assert sorted((r["ddim_eps"], r["clip_x1"] or 0) for r in ddim) == [("from_x1", 0), ("raw", 0), ("raw", 1.0)]
-    assert all(r["guidance"] == 2.0 for r in ddim)
     proc = gf("evaluate", "--task", "image", "--ckpt", dd, "--steps", "2", "--clip-x1", "0", cwd=tmp_path,
               check=False)
     assert proc.returncode != 0 and "--clip-x1" in proc.stderr and "'none'" in proc.stderr
@@ -233,8 +269,9 @@ def test_imagenet_config_trains_two_steps_on_real_shape(tmp_path, name):
 def _rank_generate(rank, world, port, out):
     import torch.distributed as dist
 
+    from gf.distributed import current
     from gf.module import GuidedFlowModule
-    from tasks.image.evaluate import generate
+    from gf.sampling import sample_sweep
     from tests.test_unet import tiny
 
     torch.set_num_threads(1)
@@ -242,13 +279,13 @@ def _rank_generate(rank, world, port, out):
     torch.manual_seed(0)
     module = GuidedFlowModule(tiny(), data_shape=[1, 16, 16]).eval()
     labels = torch.arange(10) % 10
-    res = generate(module, [1.0, 2.0], labels, steps=2, solver="euler", seed=0, batch_size=4)
+    res = sample_sweep(module, [1.0, 2.0], labels, steps=2, solver="euler", seed=0, batch_size=4, dist=current())
     if rank == 0:
         torch.save({"samples": res.samples, "cond": res.cond, "nfe": res.nfe}, out)
     dist.destroy_process_group()
 
 
-def test_generate_splits_across_ranks_and_gathers(tmp_path):
+def test_sweep_splits_across_ranks_and_gathers(tmp_path):
     import socket
 
     import torch.multiprocessing as mp

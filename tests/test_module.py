@@ -218,23 +218,28 @@ def test_ddim_eps_default_is_adm_for_every_prediction():
     (None, "none", ("raw", None)),     # "none" turns clipping off
     ("from_x1", 2.0, ("from_x1", 2.0)),
 ])
-def test_override_sampling_of_a_diffusion_module(ddim_eps, clip, expect):
-    from gf.diffusion import override_sampling
+def test_sampling_options_travel_in_the_spec_not_on_the_module(ddim_eps, clip, expect):
+    import argparse
 
-    m = DiffusionModule(small_net(), clip_x1=0.5, ddim_eps="raw")
-    assert override_sampling(m, ddim_eps, clip) is True
-    assert (m.ddim_eps, m.clip_x1) == expect
+    from gf.evaluation import sampling_specs
+
+    m = DiffusionModule(small_net(), clip_x1=0.5, ddim_eps="raw", data_shape=[2])
+    args = argparse.Namespace(seed=0, precision=None, ddim_eps=ddim_eps, clip_x1=clip, solver=["ddim"], steps=[3],
+                              nfe=None, temperature=None, noise_std=None, sde_diffusion=None, sde_norm=None,
+                              sde_last_step=None)
+    (spec,) = sampling_specs(args, m)
+    assert (spec.ddim_eps, spec.clip_x1) == expect
+    m.sample(cond=torch.tensor([0, 1]), spec=spec)
+    assert (m.ddim_eps, m.clip_x1) == ("raw", 0.5)  # the module's defaults are untouched
+    assert (m.default_spec().ddim_eps, m.default_spec().clip_x1) == ("raw", 0.5)
 
 
-def test_override_sampling_of_a_flow_is_ignored_or_refused():
-    from gf.diffusion import override_sampling
+def test_a_flow_takes_the_path_samplers_options_too():
+    from gf.evaluation import SampleSpec
 
-    flow = GuidedFlowModule(small_net())
-    assert override_sampling(flow, None, None, strict=True) is False  # nothing asked: nothing to refuse
-    assert override_sampling(flow, "raw", 1.0) is False and not hasattr(flow, "ddim_eps")
-    with pytest.raises(ValueError, match=r"--ddim-eps and --clip-x1 applies to diffusion checkpoints"):
-        override_sampling(flow, "raw", 1.0, strict=True)
-    with pytest.raises(ValueError, match=r"^--clip-x1 applies"):
-        override_sampling(flow, None, "none", strict=True)
-    with pytest.raises(ValueError, match="--ddim-eps: expected one of"):
-        override_sampling(DiffusionModule(small_net()), "clip", None)
+    flow = GuidedFlowModule(small_net(), data_shape=[2])
+    y, x0 = torch.tensor([0, 1, 2]), torch.randn(3, 2)
+    clipped = flow.sample(cond=y, x0=x0, spec=SampleSpec(solver="ddim", steps=4, clip_x1=0.05))
+    assert clipped.abs().max() <= 0.05 + 1e-6  # the last ddim step is x1_hat, clipped
+    with pytest.raises(ValueError, match="ddim_eps must be 'raw'"):
+        SampleSpec(solver="ddim", ddim_eps="clip")

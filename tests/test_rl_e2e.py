@@ -76,12 +76,13 @@ def test_fit_then_evaluate(method, data, tmp_path):
     assert "rl/normalized_return" in tags and "val/idm_loss" in tags
 
     out = tmp_path / "eval"
-    solver = ["--solver", "ddpm,ddim", "--temperature", "0.1,0.5"] if method == "diffusion" else ["--solver", "euler"]
+    solver = (["--solver", "ddpm,ddim", "--temperature", "0.1,0.5"] if method == "diffusion" else
+              ["--solver", "euler,ancestral,sde", "--temperature", "0.5"])
     args = ["evaluate", "--task", "rl", "--ckpt", run, "--episodes", 2, "--max-episode-steps", 5, "--guidance",
             "1,2", "--steps", 2, "--out", out, "--no-progress", *solver]
     gf(*args, cwd=tmp_path)
     rows = json.loads((tmp_path / "eval.json").read_text())
-    per_w = 3 if method == "diffusion" else 1  # ddpm at 2 temperatures + ddim
+    per_w = 3  # diffusion: ddpm at 2 temperatures + ddim; flow: euler, ancestral, sde
     assert len(rows) == 2 * per_w
     assert (tmp_path / "eval.csv").read_text().count("\n") == len(rows) + 1
     for r in rows:
@@ -89,28 +90,36 @@ def test_fit_then_evaluate(method, data, tmp_path):
         assert r["nfe_per_plan"] == 2 and r["plans"] == 5 and r["mean_length"] <= 5
         assert np.isfinite(r["normalized_return_mean"]) and np.isfinite(r["dataset_normalized_return"])
         assert r["ref_scores"] == "d4rl" and r["ref_min"] == pytest.approx(-20.272305)
-        assert len(r["raw_returns"].split()) == 2
-        raw = np.array(r["raw_returns"].split(), dtype=float)
+        assert len(r["raw_returns"]) == 2 and len(r["lengths"]) == 2  # lists, in JSON too
+        raw = np.array(r["raw_returns"], dtype=float)
         assert r["normalized_return_mean"] == pytest.approx(((raw + 20.272305) / (3234.3 + 20.272305)).mean(), abs=1e-3)
     if method == "diffusion":
         assert {(r["solver"], r["temperature"]) for r in rows} == {("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None)}
+    else:
+        assert {(r["solver"], r["temperature"]) for r in rows} == {("euler", None), ("ancestral", 0.5), ("sde", 0.5)}
     # --resume skips every cell already written
-    proc = gf(*args, "--resume", cwd=tmp_path)
+    gf(*args, "--resume", cwd=tmp_path)
     assert len(json.loads((tmp_path / "eval.json").read_text())) == len(rows)
-    # ... of the same weights: a row of another training step behind the same path is not reused
+    # ... of the same weights: weights retrained at the same path and step are recomputed
     assert {r["step"] for r in rows} == {6}
-    (tmp_path / "eval.json").write_text(json.dumps([dict(r, step=3) if i == 0 else r for i, r in enumerate(rows)]))
+    import torch
+
+    last = run / "checkpoints" / "last.ckpt"
+    state = torch.load(last, weights_only=False)
+    state["gf_rl"]["idm_best"] = {k: v + 0.01 for k, v in state["gf_rl"]["idm_best"].items()}  # another acting IDM
+    torch.save(state, last)
     gf(*args, "--resume", cwd=tmp_path)
     again = json.loads((tmp_path / "eval.json").read_text())
-    assert len(again) == len(rows) + 1 and sum(r["step"] == 6 for r in again) == len(rows)
+    assert len(again) == 2 * len(rows) and len({r["weights_sha256"] for r in again}) == 2
+    assert all(not r["reused"] for r in again)
 
 
 def test_evaluate_errors(data, tmp_path):
     run = tmp_path / "run"
     gf("fit", "-c", tiny_config("flow", data, str(run), tmp_path), "--trainer.max_steps", 2, cwd=tmp_path)
-    proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--solver", "ddpm", "--episodes", 1, cwd=tmp_path,
-              check=False)
-    assert proc.returncode != 0 and "--solver ddpm needs a diffusion checkpoint" in proc.stderr
+    proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--solver", "euler", "--temperature", "0.5", "--episodes", 1,
+              cwd=tmp_path, check=False)
+    assert proc.returncode != 0 and "--temperature is read by the ancestral, ddpm, sde sampler(s)" in proc.stderr
     proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--env", "NoSuchEnv-v0", "--episodes", 1, cwd=tmp_path,
               check=False)
     assert proc.returncode != 0 and "NoSuchEnv-v0" in proc.stderr

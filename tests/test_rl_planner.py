@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from gf.evaluation import SampleSpec
 from gf.nets import TemporalUNet
 from gf.paths import CosineDiffusionScheduler
-from gf.solvers import Known
 from tasks.rl.module import DiffusionPlanner, FlowPlanner, first_state_known
 from tasks.rl.planner import PlanSettings, Planner
 
@@ -67,8 +67,7 @@ def test_training_holds_the_first_state_and_leaves_it_out_of_the_loss(kind):
 def test_plans_keep_the_current_state_exactly(kind, solver):
     m = tiny(kind)
     s = torch.randn(3, D)
-    settings = PlanSettings(rtg=0.7, guidance=2.0, steps=4, solver=solver, noise_std=1.0,
-                            temperature=0.25 if solver == "ddpm" else None)
+    settings = PlanSettings(rtg=0.7, spec=SampleSpec(guidance=2.0, steps=4, solver=solver, temperature=0.25))
     planner = Planner(m, settings, num_envs=3, seed=0)
     plan = planner.plan(s)
     assert plan.shape == (3, H, D)
@@ -78,7 +77,7 @@ def test_plans_keep_the_current_state_exactly(kind, solver):
 
 def test_act_normalizes_clips_and_replans_every_k():
     m = tiny()
-    planner = Planner(m, PlanSettings(steps=2, replan_every=3), num_envs=2, action_low=np.full(A, -0.1),
+    planner = Planner(m, PlanSettings(SampleSpec(steps=2), replan_every=3), num_envs=2, action_low=np.full(A, -0.1),
                       action_high=np.full(A, 0.1), seed=0)
     obs = np.random.default_rng(0).normal(size=(2, D)).astype(np.float32)
     for step in range(7):
@@ -89,19 +88,24 @@ def test_act_normalizes_clips_and_replans_every_k():
     torch.testing.assert_close(planner.plans[:, 0], (torch.as_tensor(obs) - 0.5) / 2.0)
 
 
-def test_warm_start_starts_from_the_shifted_previous_plan():
+@pytest.mark.parametrize("solver", ["euler", "ancestral", "sde"])
+def test_warm_start_starts_from_the_shifted_previous_plan(solver):
     m = tiny()
-    planner = Planner(m, PlanSettings(steps=10, replan_every=2, warm_start=0.6), num_envs=1, seed=0)
+    planner = Planner(m, PlanSettings(SampleSpec(steps=10, solver=solver, temperature=0.5), replan_every=2,
+                                      warm_start=0.6), num_envs=1, seed=0)
     obs = np.zeros((1, D), dtype=np.float32)
     planner.act(obs, np.array([0]), 0)
     planner.act(obs, np.array([0]), 1)
     planner.act(obs, np.array([0]), 2)
     assert planner.stats.nfe == [10, 4]  # the warm replan integrates [0.6, 1] with ceil(10 * 0.4) steps
+    assert torch.equal(planner.plans[0, 0], torch.full((D,), -0.25))  # the known state, (0 - 0.5) / 2
 
 
 def test_settings_validation():
-    with pytest.raises(ValueError, match="--steps"):
-        PlanSettings(steps=0)
+    with pytest.raises(ValueError, match="steps"):
+        SampleSpec(steps=0)
+    with pytest.raises(TypeError, match="SampleSpec"):
+        PlanSettings(spec={"steps": 2})
     with pytest.raises(ValueError, match="--warm-start"):
         PlanSettings(warm_start=1.5)
     with pytest.raises(ValueError, match="--replan-every"):
@@ -210,7 +214,7 @@ class PushPlanner(ZeroPlanner):
 def test_rollout_counts_every_reward_and_stops_finished_episodes():
     from tasks.rl.rollout import rollout
 
-    res, planner = rollout(PushPlanner, "Hopper-v5", episodes=3, seed=5, max_episode_steps=60, progress=False)
+    res, planner = rollout(PushPlanner, "Hopper-v5", [5, 6, 7], max_episode_steps=60, progress=False)
     assert len(set(res.lengths.tolist())) > 1  # episodes ended at different steps
     for i in range(3):  # the same episodes stepped by hand
         env = gym.make("Hopper-v5", max_episode_steps=60)
@@ -233,34 +237,36 @@ def test_rollout_bad_env():
     from tasks.rl.rollout import rollout
 
     with pytest.raises(ValueError, match="--env 'NoSuchEnv-v0'"):
-        rollout(ZeroPlanner, "NoSuchEnv-v0", episodes=1)
+        rollout(ZeroPlanner, "NoSuchEnv-v0", [0])
 
 
 def _args(**kw):
     import argparse
 
-    base = dict(rtg=[0.8], guidance=None, solver=None, steps=[10], noise_std=[1.0], temperature=None,
-                replan_every=1, warm_start=None)
+    base = dict(seed=0, precision=None, solver=None, steps=[10], nfe=None, noise_std=None, temperature=None,
+                sde_diffusion=None, sde_norm=None, sde_last_step=None, ddim_eps=None, clip_x1=None)
     return argparse.Namespace(**{**base, **kw})
 
 
-def test_evaluation_cells_and_their_errors():
-    from tasks.rl.evaluate import DIFFUSION_GUIDANCE, FLOW_GUIDANCE, _cells
+def test_evaluation_specs_and_their_errors():
+    from gf.evaluation import sampling_specs
+    from tasks.rl.rollout import episode_seeds
 
-    flow = list(_cells(_args(), False))
-    assert [c.guidance for c in flow] == FLOW_GUIDANCE and {c.solver for c in flow} == {"euler"}
-    sched = CosineDiffusionScheduler(200)
-    diff = list(_cells(_args(solver=["ddpm", "ddim"], temperature=[0.1, 0.5]), True, sched))
-    assert len(diff) == len(DIFFUSION_GUIDANCE) * 3  # ddpm x 2 temperatures + ddim
-    assert {(c.solver, c.temperature) for c in diff} == {("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None)}
-    with pytest.raises(ValueError, match="--solver ddpm needs a diffusion checkpoint"):
-        list(_cells(_args(solver=["ddpm"]), False))
-    with pytest.raises(ValueError, match="--temperature"):
-        list(_cells(_args(solver=["ddim"], temperature=[0.5]), True, sched))
-    with pytest.raises(ValueError, match="--steps 300"):
-        list(_cells(_args(solver=["ddpm"], steps=[300]), True, sched))
-    with pytest.raises(ValueError, match="unknown --solver"):
-        list(_cells(_args(solver=["rk9"]), False))
+    flow = sampling_specs(_args(), tiny())
+    assert [(s.solver, s.steps, s.fields()["temperature"]) for s in flow] == [("euler", 10, None)]
+    diff = sampling_specs(_args(solver=["ddpm", "ddim", "sde"], temperature=[0.1, 0.5]), tiny("diffusion"))
+    assert {(s.solver, s.fields()["temperature"]) for s in diff} == {
+        ("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None), ("sde", 0.1), ("sde", 0.5)}
+    assert all(s.temperature == 0.5 for s in sampling_specs(_args(solver=["ddpm"]), tiny("diffusion")))  # the module's
+    with pytest.raises(ValueError, match="--temperature is read by"):
+        sampling_specs(_args(solver=["ddim"], temperature=[0.5]), tiny("diffusion"))
+    m = tiny("diffusion")
+    (spec,) = sampling_specs(_args(solver=["ddpm"], steps=[30]), m)
+    with pytest.raises(ValueError, match="trained on 20 diffusion steps"):
+        Planner(m, PlanSettings(spec), num_envs=1).plan(torch.zeros(1, D))
+    # the episodes of two evaluation seeds are different starts; episode i is the same in any chunk
+    assert episode_seeds(0, 0, 4)[2:] == episode_seeds(0, 2, 2) and not set(episode_seeds(0, 0, 20)) & set(
+        episode_seeds(1, 0, 20))
 
 
 def test_clipping_x1_bounds_diffusion_plans():
@@ -273,7 +279,7 @@ def test_clipping_x1_bounds_diffusion_plans():
     s = torch.zeros(2, D)
     with torch.no_grad():  # an untrained net's eps is far from the noise: an extreme case of a net's error
         m.net.final[-1].bias.fill_(3.0)
-    loose = Planner(m, PlanSettings(steps=200, solver="ddpm", temperature=0.5), num_envs=2).plan(s)
-    m.clip_x1 = 5.0
-    tight = Planner(m, PlanSettings(steps=200, solver="ddpm", temperature=0.5), num_envs=2).plan(s)
+    spec = SampleSpec(steps=200, solver="ddpm", temperature=0.5)
+    loose = Planner(m, PlanSettings(spec), num_envs=2).plan(s)
+    tight = Planner(m, PlanSettings(spec.replace(clip_x1=5.0)), num_envs=2).plan(s)
     assert float(loose.abs().max()) > 50 and float(tight.abs().max()) <= 5.0 + 1e-4

@@ -119,7 +119,10 @@ def test_fit_writes_a_checkpoint_with_the_data_metadata(run, corpus):
     assert last.is_file()
     ckpt = torch.load(last, weights_only=True, map_location="cpu")  # plain dicts, lists, tensors
     assert ckpt["global_step"] == 4
-    meta = ckpt["gf_tts"]["meta"]
+    from gf.evaluation.data import datamodule_state
+
+    meta = datamodule_state(ckpt)  # the MelDataModule state Lightning saves: the data facts travel once
+    assert meta == ckpt["MelDataModule"] and "gf_tts" not in ckpt
     for key in ("frontend", "vocab", "mel_mean", "mel_std", "manifest"):
         assert key in meta, key
     assert meta["manifest"] == str(manifest)
@@ -186,6 +189,18 @@ def test_evaluate_audio_and_plots(evaluated, mode):
         assert (p.parent / f"{p.name}_similarity.png").stat().st_size > 0
 
 
+def test_evaluate_resume_reuses_every_row(evaluated, run):
+    """``--resume`` with the same weights and settings computes nothing: no audio is written again."""
+    p = _prefix(evaluated, "text-only")
+    before = _rows(evaluated, "text-only")
+    gone = p.parent / f"{p.name}_audio" / "w1" / "0000.wav"
+    gone.unlink()
+    main(["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", "text-only",
+          "--guidance", ",".join(str(w) for w in GUIDANCE), "--nfe", "4", "--solver", "midpoint",
+          "--num-utterances", str(N_EVAL), "--out", str(p), "--resume"])
+    assert _rows(evaluated, "text-only") == before and not gone.exists()
+
+
 def test_evaluate_texts_file(run, tmp_path):
     texts = tmp_path / "texts.txt"
     texts.write_text("The little boat drifted slowly across the lake.\n\nWe ate warm bread by the fire.\n")
@@ -205,7 +220,7 @@ def test_evaluate_texts_file(run, tmp_path):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--mode", "nonsense"], "nonsense"),
-    (["--nfe", "5", "--solver", "midpoint"], "--nfe 5"),
+    (["--nfe", "4", "--solver", "dopri5"], "adaptive"),
 ])
 def test_evaluate_bad_options(run, tmp_path, argv, needle, capsys):
     msg = _exit_message(["evaluate", "--task", "tts", "--ckpt", str(run), *argv, "--out", str(tmp_path / "bad")], capsys)

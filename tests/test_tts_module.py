@@ -10,7 +10,7 @@ from datamodules.audio import MelFrontend
 from gf.module import GuidedFlowModule
 from gf.nets import MLPVelocityNet
 from gf.nets.voicebox import VoiceboxNet
-from tasks.tts.evaluate import prompt_cut, steps_for
+from tasks.tts.evaluate import prompt_cut
 from tasks.tts.module import Prompt, TTSFlowModule, draw_frame_spans
 
 M = 8
@@ -145,13 +145,22 @@ def test_normalize_round_trip_uses_the_stored_statistics():
 
 
 def test_checkpoint_carries_the_metadata():
+    """The data facts are the DataModule state Lightning saves in the checkpoint (under the class's name), read
+    back when the module is loaded; checkpoints of earlier versions kept a copy under gf_tts, still read."""
     m = module()
-    ckpt = {}
+    ckpt = {"state_dict": m.state_dict(), "global_step": 3}
+    m.data_class = "datamodules.mel.MelDataModule"
     m.on_save_checkpoint(ckpt)
+    assert ckpt["gf_datamodule"] == "datamodules.mel.MelDataModule" and "gf_tts" not in ckpt
+    ckpt["MelDataModule"] = m.tts_meta  # what Lightning writes from MelDataModule.state_dict()
     other = module()
-    other.tts_meta = None
+    other.data_state = None
     other.on_load_checkpoint(ckpt)
     assert other.tts_meta == m.tts_meta and other.vocab == m.vocab
+    legacy = module()
+    legacy.data_state = None
+    legacy.on_load_checkpoint({"state_dict": m.state_dict(), "gf_tts": {"meta": m.tts_meta}})
+    assert legacy.tts_meta == m.tts_meta
 
 
 @pytest.mark.parametrize("guidance", [1.0, 2.5, "interval:2.5:0.2:0.8"])
@@ -180,8 +189,3 @@ def test_prompt_checks_and_helpers():
         Prompt(mel=torch.zeros(5, M), phone_ids=[1, 2], durations=[2, 2])
     words = [("a", 0.0, 1.0), ("b", 1.0, 2.9), ("c", 2.9, 3.5)]
     assert prompt_cut(words, 3.0) == 2 and prompt_cut(words, 0.5) == 0
-    assert steps_for(32, "midpoint") == 16 and steps_for(10, "euler") == 10
-    with pytest.raises(ValueError, match="multiple"):
-        steps_for(5, "midpoint")
-    with pytest.raises(ValueError, match="fixed-step"):
-        steps_for(8, "dopri5")

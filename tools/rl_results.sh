@@ -11,6 +11,11 @@
 #   bash tools/rl_results.sh plan        # the plan figure (fig:hopper_traj)
 #   bash tools/rl_results.sh diffusion_v # the baseline trained with v-prediction (8k steps) at K = 5, 20, 200
 #   bash tools/rl_results.sh rtgnoise    # flow on hopper-medium: target return 0.5 / 0.9 x w 1 / 2 x noise std 0.1 / 1
+# The controlled comparison (README "Flow vs DDPM, controlled"; tools/rl_compare.py):
+#   bash tools/rl_results.sh compare_train   # flow, DDPM-v, DDPM-eps (and the flow on DDPM-v's training side) x SEEDS, 16k steps
+#   bash tools/rl_results.sh compare         # validation sweep, selection, test episodes, table, speedup, figure
+#   bash tools/rl_results.sh compare_curves  # return vs training step (2k, 4k, 8k, 16k) at each method's best sampler
+#   bash tools/rl_results.sh walker          # walker2d-medium: data, flow and DDPM-v (seed 0), the flow's K = 10 and DDPM-v's K = 100
 # EPISODES (default 20) episodes per cell; STEPS_REPLAN (default 4) replans every 4 env steps in the K ablation,
 # which on 2 CPU cores is what makes K = 200 affordable (the guidance table replans every step, as the paper).
 # Tables are written after every cell and --resume keeps the cells already computed. Outputs: results/rl/.
@@ -105,5 +110,45 @@ case "${1:-guidance}" in
     $PY tools/plot_plan.py --ckpt "$(run hopper_medium_flow)" --data data/d4rl/hopper-medium-s0.hdf5 \
       --rtg 0.8 --guidance 3.0 --out results/rl/hopper_plan.png
     ;;
-  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v" >&2; exit 2 ;;
+  compare_train)  # 16,000 steps each; checkpoints every 2,000 (the learning curves read them)
+    for s in ${SEEDS:-0 1 2}; do
+      suf=$([ "$s" = 0 ] && echo "" || echo "_s$s")
+      for m in ${METHODS:-flow diffusion_v diffusion flow_ddpmt}; do
+        d=runs/d4rl/hopper_medium_${m}_cpu$suf
+        ls "$d"/checkpoints/*-step=16000.ckpt >/dev/null 2>&1 && continue
+        extra=()
+        cfg=$m
+        # the flow on DDPM-v's training side: Decision Diffuser's 200 cosine noise levels and v-prediction's weighting
+        [ "$m" = flow_ddpmt ] && { cfg=flow; extra=(--model.init_args.train_time knots:cosine:200 --model.init_args.loss_weighting v); }
+        GF_NUM_THREADS=${GF_NUM_THREADS:-1} $GF fit -c configs/d4rl/hopper_medium_${cfg}_cpu.yaml --seed_everything "$s" \
+          --trainer.default_root_dir "$d" --trainer.max_steps 16000 "${extra[@]}"
+      done
+    done
+    ;;
+  compare)
+    C="$PY tools/rl_compare.py --methods ${METHODS:-flow ddpm_v ddpm_eps flow_ddpm_t} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
+    $C validate --k "${K_VAL:-10,100}"
+    $C select
+    $C test --k "${K:-1,2,5,10,20,50,100}"
+    $C table --k "${K:-1,2,5,10,20,50,100}"
+    # the headline cells again with replanning at every env step (the paper's loop)
+    $C test --k 10,100 --replan-every 1 --kind test_replan1
+    $C table --k 10,100 --replan-every 1 --kind test_replan1
+    ;;
+  compare_curves)
+    C="$PY tools/rl_compare.py --methods flow ddpm_v --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
+    $C curves --k 10,100 --steps 2000,4000,8000,16000
+    ;;
+  walker)
+    [ -f data/d4rl/walker2d-medium-s0.hdf5 ] || $PY tools/make_d4rl_dataset.py --env Walker2d-v5 --kind medium --seed 0 \
+      --transitions 200000 --out data/d4rl/walker2d-medium-s0.hdf5
+    for m in flow diffusion_v; do
+      d=runs/d4rl/walker2d_medium_${m}_cpu
+      ls "$d"/checkpoints/*-step=16000.ckpt >/dev/null 2>&1 || \
+        GF_NUM_THREADS=${GF_NUM_THREADS:-1} $GF fit -c configs/d4rl/walker2d_medium_${m}_cpu.yaml --trainer.max_steps 16000
+    done
+    # the hopper comparison's chosen settings (results/rl/compare/selected.json), on walker2d's test episodes
+    $PY tools/rl_compare.py walker
+    ;;
+  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_curves|walker" >&2; exit 2 ;;
 esac

@@ -39,6 +39,7 @@ trainer:
         guidance: 2.0
         solver: ddpm
         steps: 20
+        weights: ema  # the averaged weights, which the checkpoint holds
 model:
   class_path: tasks.rl.module.DiffusionPlanner
   init_args:

@@ -39,6 +39,7 @@ trainer:
         guidance: 1.5
         solver: euler
         steps: 10
+        weights: ema  # the averaged weights, which the checkpoint holds
 model:
   class_path: tasks.rl.module.FlowPlanner
   init_args:

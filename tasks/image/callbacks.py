@@ -1,4 +1,5 @@
-"""Training-time monitoring for image models: sample grids (TensorBoard + PNG) with the EMA weights."""
+"""Training-time monitoring for image models (:class:`gf.evaluation.PeriodicEval`): sample grids (TensorBoard + PNG)
+and FID on a few samples, with the EMA weights by default."""
 
 from __future__ import annotations
 
@@ -6,21 +7,14 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-from lightning.pytorch import Callback
-from lightning.pytorch.callbacks import WeightAveraging
 from lightning.pytorch.loggers import TensorBoardLogger
 
+from gf.evaluation import PeriodicEval, SampleSpec, require_reference_images
 from gf.plotting import plot_samples
 from gf.precision import check_precision
-from gf.sampling import sample_sweep
+from gf.sampling import sample_sweep, sweep_batches
 
-
-def averaged_module(trainer, pl_module):
-    """The module holding the EMA weights during fit (Lightning's WeightAveraging copy), else ``pl_module``."""
-    for cb in trainer.callbacks:
-        if isinstance(cb, WeightAveraging) and getattr(cb, "_average_model", None) is not None:
-            return cb._average_model.module
-    return pl_module
+__all__ = ["SampleGridCallback", "FIDCallback", "image_grid"]
 
 
 def image_grid(samples: torch.Tensor, nrow: int) -> torch.Tensor:
@@ -30,92 +24,120 @@ def image_grid(samples: torch.Tensor, nrow: int) -> torch.Tensor:
     return make_grid(((samples.clamp(-1, 1) + 1) / 2).float(), nrow=nrow, padding=1)
 
 
-class SampleGridCallback(Callback):
-    """Every ``every_n_steps`` optimizer steps and when training ends, sample ``per_class`` images per class at
-    each guidance weight with the EMA weights (the same noise for every weight) and log the grid (rows =
-    classes, a block of ``per_class`` columns per weight) to TensorBoard and to
-    ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
+def _spec(module, solver: str, steps: int, seed: int, precision: str | None) -> SampleSpec:
+    spec = module.default_spec().replace(solver=solver, steps=steps, seed=seed)
+    return spec.replace(precision=precision) if precision is not None else spec
 
-    Optionally also logs Frechet distances on ``fd_samples`` samples per weight against ``fd_ref_num``
-    training images (in-memory DataModules): the domain FD in a real-data classifier's features
-    (``fd_classifier``, from ``tools/train_classifier.py``) and/or Inception FID (``fid: true``; about 3 minutes
-    per 1,000 images on 2 CPU cores). Reference statistics are cached in ``{default_root_dir}/fid_refs``.
-    ``precision`` (``"32"``, ``"bf16"``; default: the module's ``sample_precision``) is the grid's sampling
-    precision (:mod:`gf.precision`).
+
+class SampleGridCallback(PeriodicEval):
+    """Every ``every_n_steps`` optimizer steps and when training ends, sample ``per_class`` images per class at each
+    guidance weight (the same noise for every weight) and log the grid (rows = classes, a block of ``per_class``
+    columns per weight) to TensorBoard and to ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
+
+    ``weights`` (``ema``, the default, or ``raw``: :class:`gf.evaluation.PeriodicEval`). ``precision`` (``"32"``,
+    ``"bf16"``; default: the module's ``sample_precision``) is the grid's sampling precision (:mod:`gf.precision`).
+    FID during training is :class:`FIDCallback`.
     """
 
     def __init__(self, guidance: Sequence[float | str] = (1.0, 2.0, 3.0), every_n_steps: int = 1000, steps: int = 20,
-                 solver: str = "midpoint", num_classes: int = 10, seed: int = 0, fd_classifier: str | None = None,
-                 fid: bool = False, fd_samples: int = 200, fd_ref_num: int = 1000, per_class: int = 8,
-                 precision: str | None = None) -> None:
-        super().__init__()
+                 solver: str = "midpoint", num_classes: int = 10, seed: int = 0, per_class: int = 8,
+                 precision: str | None = None, weights: str = "ema") -> None:
+        super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=True)
         if per_class < 1:
             raise ValueError(f"SampleGridCallback: per_class must be >= 1, got {per_class}")
         self.per_class = int(per_class)
-        self.guidance, self.every_n_steps, self.steps, self.solver = list(guidance), every_n_steps, steps, solver
-        self.num_classes, self.seed, self.fd_classifier, self.fid = num_classes, seed, fd_classifier, fid
-        self.fd_samples, self.fd_ref_num = fd_samples, fd_ref_num
+        self.guidance, self.steps, self.solver = list(guidance), steps, solver
+        self.num_classes, self.seed = num_classes, seed
         self.precision = check_precision(precision, "SampleGridCallback precision") if precision is not None else None
-        self._extractors = None
+        self._grid = None
 
-    def _log(self, trainer, pl_module, tag: str) -> None:
-        module = averaged_module(trainer, pl_module)
-        was_training = module.training
-        module.eval()
+    def evaluate(self, trainer, pl_module, module, step: int, tag: str) -> None:
         cond = torch.arange(self.num_classes).repeat_interleave(self.per_class)
-        reused = getattr(self, "_grid", (None, None))[0] == trainer.global_step  # final == the last periodic grid
+        reused = self._grid is not None and self._grid[0] == step  # final == the last periodic grid
         if reused:
             res = self._grid[1]
         else:
-            res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed,
-                               precision=self.precision)
-            self._grid = (trainer.global_step, res)
+            res = sample_sweep(module, self.guidance, cond,
+                               spec=_spec(module, self.solver, self.steps, self.seed, self.precision))
+            self._grid = (step, res)
         out = Path(trainer.default_root_dir) / "samples"
-        if trainer.is_global_zero:
-            plot_samples(res.samples, res.guidance, cond, out / f"{tag}.png", nfe=res.nfe,
-                         title=f"step {trainer.global_step}, {self.solver} {self.steps} steps (EMA"
-                               f"{', ' + res.meta['precision'] if res.meta['precision'] != '32' else ''})",
-                         per_class=self.per_class)
-            # rows = classes; each row holds the per_class samples of every weight, weight-major
-            w, n = res.samples.shape[:2]
-            per_row = res.samples.reshape(w, self.num_classes, self.per_class, *res.samples.shape[2:]).transpose(0, 1)
-            grid = image_grid(per_row.reshape(-1, *res.samples.shape[2:]), nrow=w * self.per_class)
-            for logger in trainer.loggers if not reused else []:
-                if isinstance(logger, TensorBoardLogger):
-                    logger.experiment.add_image("samples/guidance_" + "_".join(str(w) for w in res.guidance),
-                                                grid, global_step=trainer.global_step)
-        if (self.fd_classifier or self.fid) and not reused:
-            self._log_fd(trainer, module)
-        module.train(was_training)
+        precision = res.meta["precision"]
+        plot_samples(res.samples, res.guidance, cond, out / f"{tag}.png", nfe=res.nfe,
+                     title=f"step {step}, {self.solver} {self.steps} steps ({self.weights.upper()}"
+                           f"{', ' + precision if precision != '32' else ''})", per_class=self.per_class)
+        if reused:
+            return
+        # rows = classes; each row holds the per_class samples of every weight, weight-major
+        w = res.samples.shape[0]
+        per_row = res.samples.reshape(w, self.num_classes, self.per_class, *res.samples.shape[2:]).transpose(0, 1)
+        grid = image_grid(per_row.reshape(-1, *res.samples.shape[2:]), nrow=w * self.per_class)
+        for logger in trainer.loggers:
+            if isinstance(logger, TensorBoardLogger):
+                logger.experiment.add_image("samples/guidance_" + "_".join(str(g) for g in res.guidance), grid,
+                                            global_step=step)
 
-    def _log_fd(self, trainer, module) -> None:
-        from tasks.image.metrics import ClassifierFeatures, InceptionFeatures, frechet_distance, reference_stats
 
-        dm = trainer.datamodule
-        if self._extractors is None:
-            self._extractors = {}
-            if self.fd_classifier:
-                self._extractors["fd_domain"] = ClassifierFeatures(self.fd_classifier)
-            if self.fid:
-                self._extractors["fid"] = InceptionFeatures()
-            real = dm.train_x[: self.fd_ref_num]
-            name = getattr(dm, "dataset_name", type(dm).__name__) + "-train"
-            cache = Path(trainer.default_root_dir) / "fid_refs"
-            self._refs = {k: reference_stats(e, real, name, cache)[:3] for k, e in self._extractors.items()}
-        cond = torch.arange(self.fd_samples) % self.num_classes
-        res = sample_sweep(module, self.guidance, cond, steps=self.steps, solver=self.solver, seed=self.seed + 7,
-                           precision=self.precision)
-        for key, ext in self._extractors.items():
-            for i, w in enumerate(res.guidance):
-                value = frechet_distance(ext, self._refs[key], res.samples[i])
-                for logger in trainer.loggers:
-                    logger.log_metrics({f"{key}/w{w}_nfe{res.nfe[i]:g}": value}, step=trainer.global_step)
+class FIDCallback(PeriodicEval):
+    """Every ``every_n_steps`` optimizer steps, Inception FID of ``num_samples`` samples per guidance weight against
+    the training data's reference statistics, logged as ``val/fid`` (the first weight) and ``val/fid_w{w}``.
 
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        step = trainer.global_step
-        if self.every_n_steps > 0 and step > 0 and step % self.every_n_steps == 0 and step != getattr(self, "_last", -1):
-            self._last = step
-            self._log(trainer, pl_module, f"step_{step}")
+    ``classifier`` (a real-data classifier of ``tools/train_classifier.py``) measures the domain Frechet distance in
+    its penultimate features instead (fast; logged as ``val/fd`` and ``val/fd_w{w}``).
 
-    def on_train_end(self, trainer, pl_module) -> None:
-        self._log(trainer, pl_module, "final")
+    The reference statistics (``ref_num`` images of ``ref_split``, all when ``None``) come from the DataModule's
+    ``reference_images`` (:class:`gf.evaluation.data.ReferenceImages`), computed once and cached in ``ref_cache``
+    (default ``{default_root_dir}/fid_refs``); ``ref_stats`` takes a published statistics file instead
+    (:func:`tasks.image.metrics.read_stats_file`). Runs on rank 0 (other ranks wait at their next collective): keep
+    ``num_samples`` small during training; the paper's 50,000-sample FID is ``gf evaluate --task image``.
+    """
+
+    def __init__(self, every_n_steps: int = 10000, num_samples: int = 1000, guidance: Sequence[float | str] = (1.0,),
+                 steps: int = 20, solver: str = "midpoint", seed: int = 0, batch_size: int = 250,
+                 ref_split: str = "train", ref_num: int | None = 10000, ref_stats: str | None = None,
+                 ref_cache: str | None = None, inception: str | None = None, classifier: str | None = None,
+                 precision: str | None = None, weights: str = "ema", at_end: bool = False) -> None:
+        super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=at_end)
+        if num_samples < 2:
+            raise ValueError(f"FIDCallback: num_samples must be >= 2, got {num_samples}")
+        self.num_samples, self.guidance, self.steps, self.solver = int(num_samples), list(guidance), steps, solver
+        self.seed, self.batch_size = seed, int(batch_size)
+        self.ref_split, self.ref_num, self.ref_stats, self.ref_cache = ref_split, ref_num, ref_stats, ref_cache
+        self.inception, self.classifier = inception, classifier
+        self.metric = "fd" if classifier else "fid"
+        self.precision = check_precision(precision, "FIDCallback precision") if precision is not None else None
+        self._extractor = self._ref = None
+        self.history: list[tuple[int, dict]] = []
+
+    def _setup(self, trainer, device) -> None:
+        from tasks.image.metrics import ClassifierFeatures, InceptionFeatures, read_stats_file, reference_stats
+
+        self._extractor = (ClassifierFeatures(self.classifier) if self.classifier else
+                           InceptionFeatures(self.inception)).to(device)
+        if self.ref_stats:
+            self._ref = read_stats_file(self.ref_stats, self._extractor, progress=False)
+            return
+        dm = require_reference_images(trainer.datamodule, "FIDCallback")
+        cache = Path(self.ref_cache) if self.ref_cache else Path(trainer.default_root_dir) / "fid_refs"
+        self._ref = reference_stats(self._extractor, dm, self.ref_split, self.ref_num, cache, progress=False,
+                                    device=device)
+
+    def evaluate(self, trainer, pl_module, module, step: int, tag: str) -> None:
+        from tasks.image.metrics import FeatureMoments, frechet_distance
+
+        device = next(module.parameters()).device
+        if self._extractor is None:
+            self._setup(trainer, device)
+        num_classes = int(trainer.datamodule.num_classes)
+        labels = torch.arange(self.num_samples) % num_classes
+        base = _spec(module, self.solver, self.steps, self.seed, self.precision)
+        specs = [base.replace(guidance=w) for w in self.guidance]
+        moments = [FeatureMoments(self._extractor.num_features) for _ in specs]
+        for _, _, sols in sweep_batches(module, specs, labels, batch_size=self.batch_size):
+            for m, sol in zip(moments, sols):
+                m.add(self._extractor, sol.x)
+        values, name = {}, self.metric
+        for spec, m in zip(specs, moments):
+            values[f"val/{name}_w{spec.label}"] = frechet_distance(self._extractor, self._ref, m)
+        values[f"val/{name}"] = values[f"val/{name}_w{specs[0].label}"]
+        self.history.append((step, values))
+        self.log_metrics(trainer, pl_module, values, step)

@@ -9,8 +9,10 @@ One ``gf fit`` writes everything ``gf evaluate --task rl`` needs into the checkp
 * the inverse dynamics model ``a_t = f(s_t, s_{t+1})`` (:class:`tasks.rl.idm.InverseDynamics`), trained in the
   same step on the window's consecutive valid pairs, as Decision Diffuser does; the weights with the best
   validation loss are kept (``app:expr_details``) in ``checkpoint["gf_rl"]["idm_best"]``;
-* the dataset's metadata (state normalizer, reward scale, env id, horizon, discount, the dataset's own return)
-  from :meth:`datamodules.d4rl.D4RLDataModule.metadata`, in ``checkpoint["gf_rl"]["meta"]``.
+* the dataset's metadata (state normalizer, reward scale, env id, horizon, discount, the dataset's own return):
+  the :class:`datamodules.d4rl.D4RLDataModule` state that Lightning saves in the checkpoint
+  (:meth:`~datamodules.d4rl.D4RLDataModule.metadata`), read back as ``rl_meta`` (:mod:`gf.evaluation.data`;
+  checkpoints of earlier versions kept a copy in ``checkpoint["gf_rl"]["meta"]``, which is still read).
 
 The total loss is ``plan loss + IDM loss``; the two have disjoint parameters, so with one Adam (one parameter
 group each, the IDM's at ``idm_lr``) each part trains as if alone.
@@ -52,7 +54,6 @@ class PlannerParts:
         self.idm = InverseDynamics(obs_dim, act_dim, idm_hidden, idm_dropout)
         self.idm_lr = float(idm_lr)
         self.idm_pairs_per_window = idm_pairs_per_window
-        self.rl_meta: dict[str, Any] = {}
         self.idm_best: dict[str, Tensor] | None = None
         self.idm_best_loss = math.inf
         self._idm_val: list[float] = [0.0, 0.0]
@@ -143,11 +144,20 @@ class PlannerParts:
 
     # --- dataset metadata and the best IDM in the checkpoint -----------------------------------------------------
 
+    @property
+    def rl_meta(self) -> dict[str, Any]:
+        """The dataset's metadata: the DataModule state of the fit or of the checkpoint (``{}`` when there is none)."""
+        return dict(self.data_state or {})
+
+    @rl_meta.setter
+    def rl_meta(self, meta: dict[str, Any]) -> None:
+        """Set the metadata by hand (a planner built in Python, without a DataModule)."""
+        self.data_state = dict(meta)
+
     def on_fit_start(self) -> None:
-        dm = getattr(self.trainer, "datamodule", None)
-        if dm is not None and hasattr(dm, "metadata"):
-            self.rl_meta = dm.metadata()
-            self._check_meta(self.rl_meta, source=type(dm).__name__)
+        super().on_fit_start()
+        if self.data_state:
+            self._check_meta(self.data_state, source=type(self.trainer.datamodule).__name__)
 
     def _check_meta(self, meta: dict[str, Any], source: str) -> None:
         net = self.net
@@ -163,15 +173,19 @@ class PlannerParts:
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_save_checkpoint(checkpoint)
-        checkpoint["gf_rl"] = {"meta": self.rl_meta, "idm_best": self.idm_best,
-                               "idm_best_loss": self.idm_best_loss}
+        checkpoint["gf_rl"] = {"idm_best": self.idm_best, "idm_best_loss": self.idm_best_loss}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_load_checkpoint(checkpoint)
         rl = checkpoint.get("gf_rl") or {}
-        self.rl_meta = dict(rl.get("meta") or {})
+        if not self.data_state and rl.get("meta"):  # checkpoints of earlier versions kept a copy here
+            self.data_state = dict(rl["meta"])
         self.idm_best = rl.get("idm_best")
         self.idm_best_loss = float(rl.get("idm_best_loss", math.inf))
+
+    def evaluated_tensors(self) -> dict[str, Any]:
+        """The state dict and the best inverse dynamics model, which acts (:meth:`inverse_dynamics`)."""
+        return {"state_dict": self.state_dict(), "idm_best": self.idm_best}
 
     def inverse_dynamics(self) -> InverseDynamics:
         """The IDM for acting, in eval mode: the best-validation weights when validation ran, else the current ones."""
@@ -190,6 +204,8 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         idm_hidden, idm_dropout, idm_lr: the inverse dynamics MLP (1024 units, dropout 0.1, Adam 1e-4).
         idm_pairs_per_window: train the IDM on this many random consecutive pairs of each window (``None``: all
             ``H - 1``, as Decision Diffuser; on a CPU the IDM on all pairs costs twice the planner's step).
+        train_time, loss_weighting: the training side (:mod:`gf.time_sampling`): ``knots:cosine:200`` with ``v``
+            trains the flow on Decision Diffuser's noise levels with DDPM-v's loss weighting.
     """
 
     def __init__(
@@ -212,11 +228,13 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
         sample_precision: str = "32",
+        train_time: str = "uniform",
+        loss_weighting: str = "none",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
                          sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
-                         sample_precision=sample_precision)
+                         sample_precision=sample_precision, train_time=train_time, loss_weighting=loss_weighting)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
 
 

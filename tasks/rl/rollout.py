@@ -2,8 +2,8 @@
 
 Every reward is counted, the terminal step's included; an episode ends at termination or truncation (the
 env's time limit, 1000 steps for the MuJoCo locomotion tasks) and its environment then stops taking part in
-planning: gymnasium's next-step autoreset restarts its sub-env, whose later steps are ignored. Episode ``i`` is
-seeded with ``seed + i``.
+planning: gymnasium's next-step autoreset restarts its sub-env, whose later steps are ignored. Episode ``i`` resets
+with ``seeds[i]`` (:func:`episode_seeds`: the evaluation's seed rule, :mod:`gf.seeds`).
 """
 
 from __future__ import annotations
@@ -12,9 +12,17 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm.auto import tqdm
+from gf.evaluation.progress import progress as progress_bar
+from gf.seeds import eval_seed
 
-__all__ = ["RolloutResult", "make_envs", "rollout"]
+__all__ = ["RolloutResult", "make_envs", "rollout", "episode_seeds"]
+
+
+def episode_seeds(seed: int, start: int, count: int) -> list[int]:
+    """The environment reset seeds of episodes ``start .. start + count - 1`` of an evaluation seeded ``seed``:
+    :func:`gf.seeds.eval_seed` ``(seed, "episode", i)`` (32 bits), so the episodes of two evaluation seeds (test and
+    validation episodes) are different starts, and episode ``i`` is the same whatever chunk runs it."""
+    return [eval_seed(seed, "episode", i) % 2**32 for i in range(start, start + count)]
 
 
 @dataclass
@@ -44,25 +52,27 @@ def make_envs(env_id: str, num_envs: int, max_episode_steps: int | None = None):
         raise ValueError(f"--env {env_id!r}: gymnasium cannot make it ({e})") from None
 
 
-def rollout(planner_factory, env_id: str, episodes: int, seed: int = 0, max_episode_steps: int | None = None,
+def rollout(planner_factory, env_id: str, seeds: list[int], max_episode_steps: int | None = None,
             progress: bool | str = True) -> tuple[RolloutResult, object]:
-    """Run ``episodes`` episodes with the planner ``planner_factory(num_envs, action_low, action_high)`` builds.
+    """Run one episode per reset seed of ``seeds``, in parallel, with the planner ``planner_factory(num_envs,
+    action_low, action_high)`` builds.
 
     Returns the :class:`RolloutResult` and the planner (whose ``stats`` hold plan counts, NFE and timings).
     """
+    episodes = len(seeds)
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     envs = make_envs(env_id, episodes, max_episode_steps)
     try:
         space = envs.single_action_space
         planner = planner_factory(episodes, space.low, space.high)
-        obs, _ = envs.reset(seed=[seed + i for i in range(episodes)])
+        obs, _ = envs.reset(seed=[int(s) for s in seeds])
         live = np.ones(episodes, dtype=bool)
         returns = np.zeros(episodes, dtype=np.float64)
         lengths = np.zeros(episodes, dtype=np.int64)
         actions = np.zeros((episodes, *space.shape), dtype=space.dtype)
-        bar = tqdm(total=episodes, desc=progress if isinstance(progress, str) else "episodes", unit="ep",
-                   disable=not progress, leave=False)
+        bar = progress_bar(total=episodes, desc=progress if isinstance(progress, str) else "episodes", unit="ep",
+                           enabled=bool(progress))
         t0, step = time.perf_counter(), 0
         while live.any():
             ids = np.flatnonzero(live)

@@ -12,26 +12,27 @@ the known densities of :class:`datamodules.toy2d.GaussianMixture2D`:
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
 
 from datamodules.toy2d import GaussianMixture2D
-from gf.checkpoint import read_checkpoint
 from gf.distributed import current
-from gf.parsing import guidance_list, int_list
-from gf.results import format_table, write_table
+from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, datamodule_from_checkpoint,
+                           default_out, provenance, sampling_specs)
+from gf.results import format_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.tasks import Task
 
 
-def mixture_from_checkpoint(ckpt: str | Path) -> GaussianMixture2D:
-    """Rebuild the data mixture from the datamodule hyper-parameters stored in the checkpoint."""
-    state = read_checkpoint(ckpt, map_location="cpu", mmap=True)
-    hp = state.get("datamodule_hyper_parameters")
-    if not hp:
-        raise KeyError(f"{ckpt}: no 'datamodule_hyper_parameters'; pass --radius/--std/--num-components explicitly")
-    return GaussianMixture2D(hp["num_components"], hp["radius"], hp["std"])
+def mixture_of(ckpt, args) -> GaussianMixture2D:
+    """The data mixture: ``--num-components/--radius/--std`` when given, else the checkpoint's DataModule's."""
+    if args.num_components is not None:
+        return GaussianMixture2D(args.num_components, args.radius or 1.0, args.std or 0.35)
+    dm = datamodule_from_checkpoint(ckpt)
+    if not isinstance(getattr(dm, "mixture", None), GaussianMixture2D):
+        raise ValueError(f"{ckpt}: its DataModule {type(dm).__name__} has no Gaussian mixture; pass --num-components, "
+                         "--radius and --std")
+    return dm.mixture
 
 
 def score(mixture: GaussianMixture2D, x: torch.Tensor, y: torch.Tensor) -> dict[str, float]:
@@ -51,41 +52,40 @@ class Toy2DTask(Task):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--ckpt", required=True)
-        parser.add_argument("--guidance", type=guidance_list, default=[1.0, 2.0, 3.0, 4.0],
-                            help="weights w (1: unguided) and/or schedules such as interval:3:0.2:0.8 (gf.schedules)")
-        parser.add_argument("--steps", type=int_list, default=[20])
-        parser.add_argument("--solver", default="midpoint")
-        parser.add_argument("--num-samples", type=int, default=2000, help="samples per component")
-        parser.add_argument("--seed", type=int, default=0)
-        parser.add_argument("--device", default=None)
-        parser.add_argument("--num-components", type=int, default=None)
+        add_eval_arguments(parser)
+        add_sampler_arguments(parser, guidance_default=[1.0, 2.0, 3.0, 4.0], budgets="steps,nfe",
+                              guidance_help="; default 1,2,3,4")
+        parser.add_argument("--num-samples", type=int, default=2000, help="samples per component (default 2000)")
+        parser.add_argument("--num-components", type=int, default=None, help="the mixture (default: the checkpoint's)")
         parser.add_argument("--radius", type=float, default=None)
         parser.add_argument("--std", type=float, default=None)
-        parser.add_argument("--out", default="results/toy2d_eval", help="output prefix (.csv, .json)")
 
     def run(self, args: argparse.Namespace) -> list[dict]:
-        args.ckpt = resolve_checkpoint(args.ckpt)
-        if args.num_components is not None:
-            mixture = GaussianMixture2D(args.num_components, args.radius or 1.0, args.std or 0.35)
-        else:
-            mixture = mixture_from_checkpoint(args.ckpt)
+        ckpt = resolve_checkpoint(args.ckpt)
+        mixture = mixture_of(ckpt, args)
         ctx = current()  # under torchrun the sampling batches are split across the ranks; rank 0 scores and writes
-        module = load_module(args.ckpt, device=ctx.resolve_device(args.device))
+        module = load_module(ckpt, device=ctx.resolve_device(args.device))
+        prov = provenance(module, ckpt)
+        table = ResultTable(default_out(ckpt, "toy2d", args.out), resume=args.resume, ctx=ctx)
         y = torch.arange(mixture.num_components).repeat_interleave(args.num_samples)
-        rows = []
-        for steps in args.steps:
-            res = sample_sweep(module, args.guidance, y, steps=steps, solver=args.solver, seed=args.seed,
-                               progress=f"{steps} steps", dist=ctx)
+        cell = {"task": "toy2d", "num_samples": int(y.numel()), "mixture": [mixture.num_components, mixture.radius,
+                                                                             mixture.std]}
+        for base in sampling_specs(args, module, announce=ctx.is_main):
+            specs = [base.replace(guidance=w) for w in args.guidance]
+            keys = [table.key(prov, s, **cell) for s in specs]
+            cached = table.lookup_all(keys)
+            if cached is not None:
+                table.add_reused(cached)
+                continue
+            res = sample_sweep(module, args.guidance, y, spec=base, dist=ctx,
+                               progress=False if args.no_progress else base.describe())
             if res is None:
                 continue
-            for i, w in enumerate(res.guidance):
-                rows.append({
-                    "guidance": w, "steps": steps, "solver": res.meta["solver"], "nfe": res.nfe[i],
-                    "num_samples": int(y.numel()), "seed": args.seed, "checkpoint": str(args.ckpt),
-                    **score(mixture, res.samples[i], y),
-                })
-        if ctx.is_main:
-            write_table(rows, args.out)
-            print(format_table(rows, ["guidance", "steps", "nfe", "class_agreement", "cond_log_lik", "mean_dist"]))
+            for i, spec in enumerate(specs):
+                table.add({"nfe": res.nfe[i], **spec.fields(), **cell, **score(mixture, res.samples[i], y), **prov},
+                          key=keys[i])
+        rows = table.rows
+        if ctx.is_main and rows:
+            print(format_table(rows, ["guidance", "solver", "steps", "nfe", "temperature", "class_agreement",
+                                      "cond_log_lik", "mean_dist", "reused"]))
         return rows

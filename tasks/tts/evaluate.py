@@ -13,13 +13,16 @@ Every row carries the **floor**: the same utterances' ground-truth mels through 
 ``floor_raw``: the ground-truth audio with no vocoder). Also per row: NFE, the real-time factor (synthesis seconds
 / generated audio seconds) without and with the vocoder, and, for continuation, the speaker similarity of the
 generated continuation to its own prompt versus another held-out speaker's prompt (:mod:`tasks.tts.similarity`),
-with the ground truth's as reference. Results: ``{out}.csv``/``{out}.json`` (after every weight), every utterance as
-``{out}_audio/w{w}/{i:04d}.wav`` with ``.txt`` (text, reference, transcript), ``{out}_mels.png`` and, for
-continuation, ``{out}_similarity.png``.
+with the ground truth's as reference. Results per mode (default ``--out``: ``RUN/eval/tts``): a
+:class:`gf.evaluation.ResultTable` ``{out}_{mode}.csv``/``.json`` written after every weight (``--resume``), every
+utterance as ``{out}_{mode}_audio/{setting}/{i:04d}.wav`` with ``.txt`` (text, reference, transcript),
+``{out}_{mode}_mels.png`` and, for continuation, ``{out}_{mode}_similarity.png``. Progress bars follow the
+ground-truth pass, the synthesis and the scoring.
 
 Under ``torchrun`` the utterance batches (``--batch-size``; synthesis, vocoder, ASR) are split across the ranks and
-gathered on rank 0, which computes the WER and writes every file; batch ``b``'s noise is seeded by ``--seed`` and its
-first utterance's index, so the results equal one process's with the same ``--batch-size`` (timings aside).
+gathered on rank 0, which computes the WER and writes every file; batch ``b``'s noise is seeded by
+:func:`gf.seeds.eval_seed` ``(seed, "tts", first utterance)``, so the results equal one process's with the same
+``--batch-size`` (timings aside).
 """
 
 from __future__ import annotations
@@ -35,11 +38,12 @@ import numpy as np
 import torch
 
 from gf.distributed import current, gather_ordered, split_indices
-from gf.parsing import guidance_list, guidance_value
-from gf.results import format_table, write_table
+from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, default_out, progress, provenance,
+                           sampling_specs)
+from gf.evaluation.provenance import data_digest
+from gf.results import format_table
 from gf.sampling import load_module, resolve_checkpoint
-from gf.schedules import guidance_label
-from gf.solvers import FIXED_STEP_SOLVERS
+from gf.seeds import eval_seed, generator
 from gf.tasks import Task
 
 __all__ = ["TTSTask", "EvalItem", "build_items", "prompt_cut"]
@@ -153,8 +157,8 @@ def load_tts_module(ckpt, device):
     if not isinstance(module, TTSFlowModule):
         raise ValueError(f"{ckpt} holds a {type(module).__name__}, not a tasks.tts.module.TTSFlowModule")
     if module.tts_meta is None:
-        raise ValueError(f"{ckpt} has no TTS data metadata (checkpoint['gf_tts']['meta']): it was not written by "
-                         "gf fit with a MelDataModule")
+        raise ValueError(f"{ckpt} has no TTS data metadata (the MelDataModule state in the checkpoint): it was not "
+                         "written by gf fit with a MelDataModule")
     return module
 
 
@@ -167,16 +171,6 @@ def check_phones(module, phones: list[str], what: str, max_unknown: float = 0.2)
                          "checkpoint's phone set; its phones do not come from the eSpeak NG English phonemizer that "
                          "--texts / gf sample use, so give the phones its training data used")
     return module.phone_ids(phones)
-
-
-def steps_for(nfe: int, solver: str) -> int:
-    if solver not in FIXED_STEP_SOLVERS:
-        raise ValueError(f"--solver must be a fixed-step solver {sorted(FIXED_STEP_SOLVERS)} so that --nfe is exact, "
-                         f"got {solver!r}")
-    stages = FIXED_STEP_SOLVERS[solver].stages
-    if nfe % stages:
-        raise ValueError(f"--nfe {nfe} is not a multiple of {solver}'s {stages} evaluations per step")
-    return nfe // stages
 
 
 def _save_wav(path: Path, wav: torch.Tensor, sr: int, text: dict) -> None:
@@ -231,20 +225,32 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
     plt.close(fig)
 
 
+def _setting_tag(spec, several: bool) -> str:
+    """A folder name for one setting's wavs: ``w2.2`` when only the guidance varies, else ``sde8_T0.5_w2.2``;
+    no ':' (a schedule's spec ``interval:2:0.2:0.8`` becomes ``winterval_2_0.2_0.8``)."""
+    label = spec.label
+    w = label.replace(":", "_") if isinstance(label, str) else f"{label:g}"
+    if not several:
+        return f"w{w}"
+    parts = [f"{spec.solver}{spec.steps if spec.steps is not None else ''}"]
+    if spec.fields()["temperature"] is not None:
+        parts.append(f"T{spec.temperature:g}")
+    if spec.fields()["sde_diffusion"] is not None:
+        parts.append(spec.sde_diffusion)
+    return "_".join(parts + [f"w{w}"])
+
+
 class TTSTask(Task):
     name = "tts"
     description = "Zero-shot TTS: WER vs guidance weight for continuation and text-only synthesis (tab:speech)."
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--ckpt", required=True, help="checkpoint of gf fit (a file, or a run / checkpoints dir)")
+        add_eval_arguments(parser)
+        add_sampler_arguments(parser, guidance_default=[1.0, 1.4, 1.8, 2.2, 2.6, 3.0], budgets="nfe",
+                              guidance_help="; default 1,1.4,1.8,2.2,2.6,3")
         parser.add_argument("--mode", default="continuation", help="continuation, text-only, or both comma-separated")
         parser.add_argument("--prompt-seconds", type=float, default=3.0, help="continuation prompt length (default 3)")
-        parser.add_argument("--guidance", type=guidance_list, default=[1.0, 1.4, 1.8, 2.2, 2.6, 3.0],
-                            help="comma-separated guidance weights w (w = 1: unguided) and/or schedules such as "
-                                 "interval:2.0:0.2:0.8 (gf.schedules)")
-        parser.add_argument("--nfe", type=int, default=32, help="function evaluations per synthesis (default 32)")
-        parser.add_argument("--solver", default="midpoint", help="fixed-step solver (default midpoint)")
         parser.add_argument("--manifest", default=None, help="manifest to take the test utterances from "
                                                              "(default: the checkpoint's)")
         parser.add_argument("--textgrid-dir", default=None, help="MFA TextGrids for a manifest without phones "
@@ -255,12 +261,9 @@ class TTSTask(Task):
         parser.add_argument("--texts", default=None, help="a file of sentences (one a line) to speak instead; "
                                                           "prompts come from the split's speakers")
         parser.add_argument("--vocoder", default="griffinlim", help="griffinlim[:N_ITER] or a TorchScript vocoder path")
-        parser.add_argument("--batch-size", type=int, default=8)
+        parser.add_argument("--batch-size", type=int, default=8, help="utterances per synthesis batch (default 8)")
         parser.add_argument("--duration-scale", type=float, default=1.0, help="multiply predicted durations")
-        parser.add_argument("--seed", type=int, default=0, help="noise seed (the same noise for every w)")
-        parser.add_argument("--device", default=None)
         parser.add_argument("--asr-threads", type=int, default=1)
-        parser.add_argument("--out", default=None, help="output prefix (default results/tts/{mode})")
 
     # ----------------------------------------------------------------------------------------------- evaluate
     def run(self, args: argparse.Namespace) -> list[dict]:
@@ -272,9 +275,9 @@ class TTSTask(Task):
         bad = [m for m in modes if m not in MODES]
         if bad or not modes:
             raise ValueError(f"--mode must be among {MODES}, got {args.mode!r}")
-        steps = steps_for(args.nfe, args.solver)
         ckpt = resolve_checkpoint(args.ckpt)
         module = load_tts_module(ckpt, current().resolve_device(args.device))
+        specs = sampling_specs(args, module, announce=current().is_main)
         meta = module._meta()
         manifest = args.manifest or meta.get("manifest")
         if not manifest:
@@ -297,19 +300,67 @@ class TTSTask(Task):
                 raise ValueError(f"--texts {args.texts}: no sentences")
         vocoder = load_vocoder(args.vocoder, module.frontend)
         judge = WhisperJudge(cpu_threads=args.asr_threads)
+        prov = provenance(module, ckpt)
+        base_out = default_out(ckpt, "tts", args.out)
         all_rows = []
         for mode in modes:
-            out = Path(args.out if args.out and len(modes) == 1 else
-                       (f"{args.out}_{mode}" if args.out else f"results/tts/{mode}"))
-            all_rows += self._evaluate_mode(module, ckpt, utts, texts, mode, args, steps, vocoder, judge, out)
+            out = base_out if args.out and len(modes) == 1 else base_out.with_name(f"{base_out.name}_{mode}")
+            cell = {"task": "tts", "mode": mode, "prompt_seconds": args.prompt_seconds if mode == "continuation" else
+                    None, "split": args.split, "manifest": str(manifest), "utterances": [u.id for u in utts],
+                    "texts": data_digest(texts), "vocoder": args.vocoder, "duration_scale": args.duration_scale,
+                    "batch_size": args.batch_size}
+            all_rows += self._evaluate_mode(module, ckpt, prov, utts, texts, mode, args, specs, vocoder, judge, out,
+                                            cell)
         return all_rows
 
-    def _evaluate_mode(self, module, ckpt, utts, texts, mode, args, steps, vocoder, judge, out: Path) -> list[dict]:
-        """One mode's rows. Under ``torchrun`` the ground-truth utterances and, for every ``w``, the synthesis
+    def _floor(self, module, items, mode, others, show, vocoder, judge, no_progress: bool) -> dict:
+        """The ground truth through the same vocoder and ASR (and the raw audio), its speaker similarities and the
+        mel panels; on rank 0 (``{}`` elsewhere)."""
+        from datamodules.audio import load_audio
+        from tasks.tts.asr import word_error_rate
+        from tasks.tts.similarity import speaker_similarity
+
+        ctx = current()
+        fe = module.frontend
+        sr, hop = fe.sample_rate, fe.hop_length
+        refs = [it.reference for it in items]
+        local = []
+        mine = split_indices(len(items), ctx)
+        for k in progress(mine, desc=f"{mode}: ground truth through the vocoder and ASR", unit="utt",
+                          enabled=not no_progress):
+            it = items[k]
+            wav = load_audio(it.gt_audio, sr)
+            mel = fe.mel(wav)
+            voc = vocoder(mel)
+            rec = {"hyp_v": judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr),
+                   "hyp_r": judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr),
+                   "mel": mel if it.index in show else None, "own": None, "other": None}
+            if mode == "continuation":
+                g = module.normalize(mel[it.gt_start_frame:])
+                rec["own"] = speaker_similarity(g, it.prompt.mel)
+                if others[it.index] is not None:
+                    rec["other"] = speaker_similarity(g, others[it.index].prompt.mel)
+            local.append(rec)
+        gt = gather_ordered(local, len(items), ctx)
+        if gt is None:
+            return {}
+        out = {"floor": word_error_rate(refs, [r["hyp_v"] for r in gt]),
+               "floor_raw": word_error_rate(refs, [r["hyp_r"] for r in gt]), "sim_gt_prompt": None,
+               "sim_gt_other": None,
+               "panels": [(f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", r["mel"].numpy())
+                          for it, r in zip(items, gt) if r["mel"] is not None]}
+        if mode == "continuation":
+            oth = [r["other"] for r in gt if r["other"] is not None]
+            out["sim_gt_prompt"] = float(np.mean([r["own"] for r in gt]))
+            out["sim_gt_other"] = float(np.mean(oth)) if oth else None
+        return out
+
+    def _evaluate_mode(self, module, ckpt, prov, utts, texts, mode, args, specs, vocoder, judge, out: Path,
+                       cell: dict) -> list[dict]:
+        """One mode's rows. Under ``torchrun`` the ground-truth utterances and, for every setting, the synthesis
         batches (synthesis, vocoder, ASR, similarity) are split across the ranks, round-robin, and gathered on
         rank 0, which computes WER and the means and writes every file; each batch's noise is seeded by its
         position, so the results equal one process's (the timings aside)."""
-        from datamodules.audio import load_audio
         from tasks.tts.asr import word_error_rate
         from tasks.tts.similarity import speaker_similarity
 
@@ -330,52 +381,36 @@ class TTSTask(Task):
             for it in items:
                 cand = [o for o in items if o.voice != it.voice]
                 others[it.index] = cand[it.index % len(cand)] if cand else None
-
-        # the floor: ground truth -> the same vocoder -> the same ASR (and the raw audio with no vocoder)
-        floor = floor_raw = sim_gt_p = sim_gt_o = None
-        panels: list[tuple[str, np.ndarray]] = []
+        table = ResultTable(out, resume=args.resume, ctx=ctx)
+        settings = [base.replace(guidance=w) for base in specs for w in args.guidance]
+        keys = [table.key(prov, spec, **cell) for spec in settings]
+        todo = []
+        for spec, key in zip(settings, keys):
+            reused = table.lookup(key)
+            if reused is not None:
+                table.add_reused([reused])
+            else:
+                todo.append((spec, key))
+        if not todo:
+            return table.rows
+        floor = {}
         if all(it.gt_audio for it in items):
-            local = []
-            for k in split_indices(len(items), ctx):
-                it = items[k]
-                wav = load_audio(it.gt_audio, sr)
-                mel = fe.mel(wav)
-                voc = vocoder(mel)
-                rec = {"hyp_v": judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr),
-                       "hyp_r": judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr),
-                       "mel": mel if it.index in show else None, "own": None, "other": None}
-                if mode == "continuation":
-                    g = module.normalize(mel[it.gt_start_frame:])
-                    rec["own"] = speaker_similarity(g, it.prompt.mel)
-                    if others[it.index] is not None:
-                        rec["other"] = speaker_similarity(g, others[it.index].prompt.mel)
-                local.append(rec)
-            gt = gather_ordered(local, len(items), ctx)
-            if gt is not None:
-                floor = word_error_rate(refs, [r["hyp_v"] for r in gt])
-                floor_raw = word_error_rate(refs, [r["hyp_r"] for r in gt])
-                if mode == "continuation":
-                    oth = [r["other"] for r in gt if r["other"] is not None]
-                    sim_gt_p = float(np.mean([r["own"] for r in gt]))
-                    sim_gt_o = float(np.mean(oth)) if oth else None
-                panels += [(f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", r["mel"].numpy())
-                           for it, r in zip(items, gt) if r["mel"] is not None]
-
-        rows: list[dict] = []
+            floor = self._floor(module, items, mode, others, show, vocoder, judge, args.no_progress)
+        panels: list[tuple[str, np.ndarray]] = list(floor.get("panels", []))
         starts = list(range(0, len(items), args.batch_size))
-        for w in args.guidance:
-            label = guidance_label(w)  # a number, or a schedule's spec string
-            # folder and panel names: w1, w2.5, winterval_2_0.2_0.8 (no ':' in paths; the rows keep the spec)
-            tag = label.replace(":", "_") if isinstance(label, str) else f"{label:g}"
+        for spec, key in todo:
+            tag = _setting_tag(spec, several=len(specs) > 1)
             local = []
-            for b in split_indices(len(starts), ctx):
+            mine = split_indices(len(starts), ctx)
+            for b in progress(mine, desc=f"{mode} {spec.describe()}: synthesis, vocoder, ASR", unit="batch",
+                              enabled=not args.no_progress):
                 start = starts[b]
                 batch = items[start:start + args.batch_size]
-                g = torch.Generator().manual_seed(args.seed * 1_000_003 + start)
+                g = generator(eval_seed(args.seed, "tts", start))
                 t0 = time.perf_counter()
                 res = module.synthesize([check_phones(module, it.text_phones, f"utterance {it.index}") for it in batch],
-                                        [it.prompt for it in batch], guidance=w, steps=steps, solver=args.solver,
-                                        generator=g, duration_scale=args.duration_scale)
+                                        [it.prompt for it in batch], spec=spec, generator=g,
+                                        duration_scale=args.duration_scale)
                 if torch.cuda.is_available() and next(module.parameters()).is_cuda:
                     torch.cuda.synchronize()
                 part = {"nfe": res.nfe, "synth_s": time.perf_counter() - t0, "voc_s": 0.0, "audio_s": 0.0, "utts": []}
@@ -407,54 +442,52 @@ class TTSTask(Task):
             sims_o = [u["sim_o"] for u in done if u["sim_o"] is not None]
             for it, u in zip(items, done):
                 tp = u["tp"]
-                _save_wav(out.parent / f"{out.name}_audio" / f"w{tag}" / f"{it.index:04d}.wav", u["wav"], sr,
+                _save_wav(out.parent / f"{out.name}_audio" / tag / f"{it.index:04d}.wav", u["wav"], sr,
                           {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
-                           "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": label, "nfe": nfe,
+                           "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": spec.label,
+                           "nfe": nfe, "sampler": spec.fields(),
                            "note": "the wav holds the prompt and the continuation; ASR scored the audio "
                                    "after scored_from_seconds against 'text'"})
                 if u["mel"] is not None:
-                    panels.append((f"w={tag} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
+                    panels.append((f"{tag} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
             row = {
-                "mode": mode, "w": label, "wer": word_error_rate(refs, hyps), "floor": floor, "floor_raw": floor_raw,
-                "n": len(items), "words": sum(len(r.split()) for r in refs), "nfe": nfe, "solver": args.solver,
-                "steps": steps, "rtf": synth_s / max(audio_s, 1e-9), "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
+                "mode": mode, "w": spec.label, "wer": word_error_rate(refs, hyps), "floor": floor.get("floor"),
+                "floor_raw": floor.get("floor_raw"), "n": len(items), "words": sum(len(r.split()) for r in refs),
+                "nfe": nfe, **spec.fields(), "rtf": synth_s / max(audio_s, 1e-9),
+                "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
                 "sim_prompt": float(np.mean(sims_p)) if sims_p else None,
                 "sim_other": float(np.mean(sims_o)) if sims_o else None,
-                "sim_gt_prompt": sim_gt_p, "sim_gt_other": sim_gt_o,
-                "vocoder": args.vocoder, "checkpoint": str(ckpt), "skipped": len(skipped),
-                "prompt_seconds": args.prompt_seconds if mode == "continuation" else None,
+                "sim_gt_prompt": floor.get("sim_gt_prompt"), "sim_gt_other": floor.get("sim_gt_other"),
+                **{k: v for k, v in cell.items() if k != "utterances"}, "skipped": len(skipped), **prov,
                 "device": str(next(module.parameters()).device),
             }
-            rows.append(row)
-            write_table(rows, out)
-            print(format_table([row], ["mode", "w", "wer", "floor", "nfe", "rtf", "rtf_vocoder", "sim_prompt",
-                                       "sim_other"]), flush=True)
+            table.add(row, key=key)
+            print(format_table([row], ["mode", "w", "solver", "nfe", "temperature", "wer", "floor", "rtf",
+                                       "rtf_vocoder", "sim_prompt", "sim_other"]), flush=True)
         if not ctx.is_main:
-            return rows
+            return table.rows
         _plot_mels(out.parent / f"{out.name}_mels.png", panels)
-        if mode == "continuation" and rows and rows[0]["sim_prompt"] is not None:
-            _plot_similarity(out.parent / f"{out.name}_similarity.png", rows)
-        print(format_table(rows, ["mode", "w", "wer", "floor", "floor_raw", "n", "nfe", "rtf", "rtf_vocoder",
-                                  "sim_prompt", "sim_other"]))
+        rows = table.rows
+        if mode == "continuation" and rows and rows[0].get("sim_prompt") is not None:
+            _plot_similarity(out.parent / f"{out.name}_similarity.png", [r for r in rows if r.get("sim_prompt")
+                                                                          is not None])
+        print(format_table(rows, ["mode", "w", "solver", "nfe", "temperature", "wer", "floor", "floor_raw", "n",
+                                  "rtf", "rtf_vocoder", "sim_prompt", "sim_other", "reused"]))
         return rows
 
     # ----------------------------------------------------------------------------------------------- gf sample
     @classmethod
     def add_sample_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--ckpt", required=True, help="checkpoint of gf fit (a file, or a run / checkpoints dir)")
+        add_eval_arguments(parser, resume=False, out_help="output wav (default out.wav); the mel figure goes next to "
+                                                          "it")
+        add_sampler_arguments(parser, guidance_default=None, budgets="nfe",
+                              guidance_help="; one weight or schedule (default: the checkpoint's sample_guidance)")
         parser.add_argument("--text", required=True, help="what to say")
         parser.add_argument("--prompt", default=None, help="a wav of the voice to continue (zero-shot)")
         parser.add_argument("--prompt-text", default=None, help="the prompt's transcript (needed with --prompt)")
-        parser.add_argument("--guidance", type=guidance_value, default=None,
-                            help="w (1: unguided) or a schedule such as interval:2.0:0.2:0.8 (gf.schedules); "
-                                 "default: the module's sample_guidance")
-        parser.add_argument("--nfe", type=int, default=32)
-        parser.add_argument("--solver", default="midpoint")
-        parser.add_argument("--vocoder", default="griffinlim")
-        parser.add_argument("--duration-scale", type=float, default=1.0)
-        parser.add_argument("--seed", type=int, default=0)
-        parser.add_argument("--device", default=None)
-        parser.add_argument("--out", default="out.wav", help="output wav (default out.wav); the mel goes next to it")
+        parser.add_argument("--vocoder", default="griffinlim", help="griffinlim[:N_ITER] or a TorchScript vocoder path")
+        parser.add_argument("--duration-scale", type=float, default=1.0, help="multiply predicted durations")
+        parser.set_defaults(out="out.wav")
 
     def sample(self, args: argparse.Namespace) -> dict:
         from datamodules.audio import load_audio
@@ -465,9 +498,13 @@ class TTSTask(Task):
         ctx = current()
         if not ctx.is_main:  # one utterance: nothing to split; under torchrun rank 0 makes it, the others write nothing
             return {}
-        steps = steps_for(args.nfe, args.solver)
         ckpt = resolve_checkpoint(args.ckpt)
         module = load_tts_module(ckpt, ctx.resolve_device(args.device))
+        specs = sampling_specs(args, module)
+        if len(specs) != 1 or (args.guidance and len(args.guidance) != 1):
+            raise ValueError("gf sample --task tts makes one utterance with one setting: give one value each of "
+                             "--guidance, --solver, --nfe, --temperature (gf evaluate --task tts sweeps them)")
+        spec = specs[0] if not args.guidance else specs[0].replace(guidance=args.guidance[0])
         fe = module.frontend
         vocoder = load_vocoder(args.vocoder, fe)
         prompt = None
@@ -481,19 +518,18 @@ class TTSTask(Task):
                 raise ValueError(f"--prompt {args.prompt}: {mel.shape[0]} frames are too few for the "
                                  f"{len(phones)} phones of --prompt-text")
             prompt = Prompt(mel=module.normalize(mel), phone_ids=phones, durations=dur)
-        g = torch.Generator().manual_seed(args.seed)
+        g = generator(eval_seed(args.seed, "tts", 0))
         t0 = time.perf_counter()
-        res = module.synthesize([check_phones(module, phonemize(args.text), "--text")], [prompt], guidance=args.guidance,
-                                steps=steps, solver=args.solver, generator=g, duration_scale=args.duration_scale)
+        res = module.synthesize([check_phones(module, phonemize(args.text), "--text")], [prompt], spec=spec,
+                                generator=g, duration_scale=args.duration_scale)
         synth = time.perf_counter() - t0
         mel = module.denormalize(res.mels[0].float().cpu())
         wav = vocoder(mel)[res.prompt_frames[0] * fe.hop_length:]
         out = Path(args.out)
-        w = args.guidance if args.guidance is not None else module.sample_guidance
-        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": guidance_label(w),
-                                             "nfe": res.nfe})
+        _save_wav(out, wav, fe.sample_rate, {"text": args.text, "prompt": args.prompt, "w": spec.label,
+                                             "nfe": res.nfe, "sampler": spec.fields()})
         _plot_mels(out.with_suffix(".png"), [(args.text[:80], mel.numpy())])
         summary = {"wav": str(out), "seconds": round(len(wav) / fe.sample_rate, 3), "nfe": res.nfe,
-                   "synthesis_s": round(synth, 3), "checkpoint": str(ckpt)}
+                   "synthesis_s": round(synth, 3), "checkpoint": str(ckpt), **spec.fields()}
         print(json.dumps(summary))
         return summary

@@ -15,8 +15,9 @@ prompt's mel and zeros after it; the phones are the prompt's aligned phones foll
 predicted durations. Text-only: no context at all (a fully masked context, as with ``p_text_only``).
 
 The data module's :meth:`datamodules.mel.MelDataModule.metadata` (mel front-end, phone vocabulary, normalization
-statistics, speakers) is stored in ``checkpoint["gf_tts"]["meta"]``, so a checkpoint alone synthesises and is
-evaluated with the front-end it was trained on.
+statistics, speakers) is its state, which Lightning saves in every checkpoint and the module reads back as
+``tts_meta`` (:mod:`gf.evaluation.data`; checkpoints of earlier versions kept a copy in ``checkpoint["gf_tts"]``,
+still read), so a checkpoint alone synthesises and is evaluated with the front-end it was trained on.
 """
 
 from __future__ import annotations
@@ -100,6 +101,8 @@ class TTSFlowModule(GuidedFlowModule):
         duration_*: the duration model's size; ``duration_weight`` scales its loss in the joint objective.
         sample_steps, sample_solver: defaults for synthesis (midpoint with 16 steps = 32 NFE).
         nonfinite: ``"error"`` or ``"skip"`` for a non-finite training loss (:class:`gf.module.GuidedFlowModule`).
+        train_time, loss_weighting: the distribution of training times (e.g. ``logit_normal:0:1``, as F5-TTS) and
+            the loss weighting (:mod:`gf.time_sampling`).
     """
 
     def __init__(
@@ -123,11 +126,13 @@ class TTSFlowModule(GuidedFlowModule):
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
         sample_precision: str = "32",
+        train_time: str = "uniform",
+        loss_weighting: str = "none",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
                          sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
-                         sample_precision=sample_precision)
+                         sample_precision=sample_precision, train_time=train_time, loss_weighting=loss_weighting)
         lo, hi = (float(v) for v in mask_fraction)
         if not 0.0 < lo <= hi <= 1.0:
             raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")
@@ -139,13 +144,17 @@ class TTSFlowModule(GuidedFlowModule):
                                           num_heads=duration_heads, dropout=duration_dropout)
         self.duration_weight = float(duration_weight)
         self.num_phones = num_phones
-        self.tts_meta: dict[str, Any] | None = None
 
     # --- metadata -------------------------------------------------------------------------------------------------
+    @property
+    def tts_meta(self) -> dict[str, Any] | None:
+        """The data's metadata: the DataModule state of the fit or of the checkpoint (``None`` when there is none)."""
+        return self.data_state
+
     def on_fit_start(self) -> None:
-        dm = getattr(self.trainer, "datamodule", None)
-        if dm is not None and hasattr(dm, "metadata"):
-            self.set_meta(dm.metadata())
+        super().on_fit_start()
+        if self.data_state:
+            self.set_meta(self.data_state)
 
     def set_meta(self, meta: dict[str, Any]) -> None:
         """Adopt a data module's metadata; the net must have room for its phone vocabulary."""
@@ -158,15 +167,11 @@ class TTSFlowModule(GuidedFlowModule):
         if net_mels is not None and int(net_mels) != n_mels:
             raise ValueError(f"the data's front-end has n_mels={n_mels} but the net has n_mels={net_mels}: set "
                              f"model.init_args.net.init_args.n_mels={n_mels}")
-        self.tts_meta = dict(meta)
-
-    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        super().on_save_checkpoint(checkpoint)
-        checkpoint["gf_tts"] = {"meta": self.tts_meta}
+        self.data_state = dict(meta)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_load_checkpoint(checkpoint)
-        meta = (checkpoint.get("gf_tts") or {}).get("meta")
+        meta = self.data_state or (checkpoint.get("gf_tts") or {}).get("meta")  # earlier versions' copy
         if meta is not None:
             self.set_meta(meta)
 
@@ -297,12 +302,16 @@ class TTSFlowModule(GuidedFlowModule):
     def synthesize(self, phone_ids: list[list[int]], prompts: Sequence[Prompt | None] | None = None,
                    guidance=None, steps: int | None = None, solver: str | None = None,
                    generator: torch.Generator | None = None, durations: list[list[int]] | None = None,
-                   duration_scale: float = 1.0, noise_std: float = 1.0) -> SynthesisOutput:
+                   duration_scale: float = 1.0, noise_std: float | None = None,
+                   spec=None) -> SynthesisOutput:
         """Mels for ``phone_ids`` (one list of text phone ids per utterance), continuing ``prompts`` where given.
 
         Durations are predicted unless ``durations`` (of the full sequences, prompt phones first) are given.
-        Returns normalized mels of whole utterances (prompt frames first, copied from the prompt).
+        ``spec`` (a :class:`gf.evaluation.SampleSpec`; default :meth:`default_spec`) says how to sample; ``guidance``,
+        ``steps``, ``solver`` and ``noise_std`` replace its fields. The noise (starting and injected) comes from
+        ``generator``. Returns normalized mels of whole utterances (prompt frames first, copied from the prompt).
         """
+        spec = self.resolve_spec(spec, guidance=guidance, steps=steps, solver=solver, noise_std=noise_std)
         prompts = list(prompts) if prompts is not None else [None] * len(phone_ids)
         if len(prompts) != len(phone_ids):
             raise ValueError(f"{len(phone_ids)} texts but {len(prompts)} prompts")
@@ -333,8 +342,12 @@ class TTSFlowModule(GuidedFlowModule):
             prompt_frames.append(tp)
         cond = {"phones": phones, "context": context, "frame_mask": fm}
         g_dev = generator.device if generator is not None else dev
-        x0 = noise_std * torch.randn((B, T, M), device=g_dev, dtype=dt, generator=generator).to(dev)
-        x = self.sample(cond=cond, guidance=guidance, steps=steps, solver=solver, x0=x0)
+        x0 = spec.noise_std * torch.randn((B, T, M), device=g_dev, dtype=dt, generator=generator).to(dev)
+        gen = generator
+        if generator is not None and generator.device != x0.device:  # injected noise on the model's device, seeded
+            seed = int(torch.randint(0, 2**62, (1,), generator=generator))  # by the caller's generator
+            gen = torch.Generator(device=x0.device).manual_seed(seed)
+        x = self.sample(cond=cond, spec=spec, x0=x0, generator=gen)
         mels = []
         for b in range(B):
             m = x[b, :lengths[b]].clone()

@@ -1,0 +1,334 @@
+#!/usr/bin/env python
+"""The controlled planner comparison (README "Offline RL: flow vs DDPM, controlled"): flow, DDPM-v and DDPM-eps on the
+same net, data and training steps, 3 training seeds each, every method with the same sweeps; settings chosen on
+validation episodes, numbers reported on other (test) episodes.
+
+    python tools/rl_compare.py validate --k 10,100    # w x temperature x sampler on validation episodes
+    python tools/rl_compare.py select                  # the best (w, T) per method, sampler and K (mean over seeds)
+    python tools/rl_compare.py test --k 1,2,5,10,20,50,100   # the chosen settings on the test episodes
+    python tools/rl_compare.py table                   # table, speedup at equal return, figure
+    python tools/rl_compare.py curves --steps 2000,4000,8000,16000   # return vs training step at the best sampler
+    python tools/rl_compare.py walker                  # walker2d-medium: the flow's K = 10, DDPM-v's K = 100
+
+Runs: ``runs/d4rl/{RUN}`` for training seed 0 and ``{RUN}_s{S}`` for seed ``S`` (``tools/rl_results.sh compare_train``
+trains them); the checkpoint of training step ``--step`` (default 16000). Episodes: validation episodes are
+``gf evaluate --task rl --seed 1``, test episodes ``--seed 0`` (gf.seeds: disjoint starts). Replanning every
+``--replan-every`` (default 4) env steps. Tables go to ``results/rl/compare/`` (``--out``); every
+``gf evaluate`` call is ``--resume``d, so an interrupted run goes on where it stopped.
+
+Selection rule: for each method, sampler and K, the (w, T) with the highest validation return averaged over the
+training seeds (deterministic samplers have no T). A K that was not validated takes the setting of the nearest
+validated K (in log K). Reported: per method and K, the sampler and setting chosen on validation, and its test
+return as mean +- standard error over the training seeds (each seed's return is its mean over the test episodes),
+with the plan time. The speedup at equal return is the smallest flow K whose mean test return reaches DDPM-v's best
+mean test return (over K), against that K of DDPM-v: the ratio of NFE per plan and of ms per plan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+#: method -> (run folder, its samplers: the deterministic one first)
+METHODS = {
+    "flow": ("hopper_medium_flow_cpu", ["euler", "ancestral", "sde"]),
+    "ddpm_v": ("hopper_medium_diffusion_v_cpu", ["ddim", "ddpm", "sde"]),
+    "ddpm_eps": ("hopper_medium_diffusion_cpu", ["ddim", "ddpm", "sde"]),
+    "flow_ddpm_t": ("hopper_medium_flow_ddpmt_cpu", ["euler", "ancestral", "sde"]),
+}
+LABELS = {"flow": "flow (FM-OT)", "ddpm_v": "DDPM-v", "ddpm_eps": "DDPM-eps",
+          "flow_ddpm_t": "flow, DDPM-v's training side"}
+GUIDANCE = [1.0, 1.5, 2.0, 2.5, 3.0]
+TEMPERATURES = [0.25, 0.5, 1.0]
+STOCHASTIC = ("ancestral", "ddpm", "sde")
+VAL_SEED, TEST_SEED = 1, 0
+
+
+def run_dir(method: str, seed: int, runs: Path) -> Path:
+    base = METHODS[method][0]
+    return runs / (base if seed == 0 else f"{base}_s{seed}")
+
+
+def checkpoint(method: str, seed: int, step: int, runs: Path) -> Path:
+    folder = run_dir(method, seed, runs) / "checkpoints"
+    found = sorted(folder.glob(f"*-step={step}.ckpt"))
+    if not found:
+        raise FileNotFoundError(f"no step={step} checkpoint in {folder} (train it: tools/rl_results.sh compare_train)")
+    return found[0]
+
+
+def gf_evaluate(ckpt: Path, out: Path, *, seed: int, episodes: int, replan: int, guidance, solvers, temperatures,
+                steps, dry: bool = False) -> None:
+    cmd = [str(ROOT / ".venv" / "bin" / "gf"), "evaluate", "--task", "rl", "--ckpt", str(ckpt), "--seed", str(seed),
+           "--episodes", str(episodes), "--replan-every", str(replan), "--rtg", "0.8", "--noise-std", "1.0",
+           "--guidance", ",".join(map(str, guidance)), "--solver", ",".join(solvers), "--steps",
+           ",".join(map(str, steps)), "--out", str(out), "--resume", "--no-progress"]
+    if temperatures and any(s in STOCHASTIC for s in solvers):
+        cmd += ["--temperature", ",".join(map(str, temperatures))]
+    print(" ".join(cmd), flush=True)
+    if not dry:
+        subprocess.run(cmd, check=True)
+
+
+def rows_of(path: Path) -> list[dict]:
+    return json.loads(path.read_text()) if path.is_file() else []
+
+
+def table_path(out: Path, kind: str, method: str, seed: int, step: int) -> Path:
+    return out / kind / f"{method}_s{seed}_step{step}"
+
+
+# --- subcommands -------------------------------------------------------------------------------------------------
+
+def validate(args) -> None:
+    for method, seed in itertools.product(args.methods, args.seeds):
+        ckpt = checkpoint(method, seed, args.step, args.runs)
+        for solver in METHODS[method][1]:
+            gf_evaluate(ckpt, table_path(args.out, "val", method, seed, args.step), seed=VAL_SEED,
+                        episodes=args.val_episodes, replan=args.replan_every, guidance=GUIDANCE, solvers=[solver],
+                        temperatures=TEMPERATURES if solver in STOCHASTIC else None, steps=args.k, dry=args.dry_run)
+
+
+def _setting(r: dict) -> tuple:
+    return (r["solver"], r["steps"], r["guidance"], r.get("temperature"))
+
+
+def select(args) -> dict:
+    chosen = {}
+    for method in args.methods:
+        per_seed = [rows_of(table_path(args.out, "val", method, s, args.step).with_suffix(".json")) for s in args.seeds]
+        if not all(per_seed):
+            print(f"rl_compare select: no validation rows of {method} for every seed; skipped", file=sys.stderr)
+            continue
+        by_setting: dict[tuple, list[float]] = {}
+        for rows in per_seed:
+            for r in rows:
+                if r["replan_every"] == args.replan_every and r["seed"] == VAL_SEED:
+                    by_setting.setdefault(_setting(r), []).append(r["normalized_return_mean"])
+        complete = {k: sum(v) / len(v) for k, v in by_setting.items() if len(v) == len(args.seeds)}
+        for solver in METHODS[method][1]:
+            for k in sorted({s[1] for s in complete if s[0] == solver}):
+                cands = {s: v for s, v in complete.items() if s[0] == solver and s[1] == k}
+                best = max(cands, key=cands.get)
+                chosen[f"{method}|{solver}|{k}"] = {"method": method, "solver": solver, "steps": k,
+                                                   "guidance": best[2], "temperature": best[3],
+                                                   "validation_return": cands[best], "candidates": len(cands)}
+        # the best sampler per K on validation
+        for k in sorted({c["steps"] for c in chosen.values() if c["method"] == method}):
+            mine = [c for c in chosen.values() if c["method"] == method and c["steps"] == k]
+            best = max(mine, key=lambda c: c["validation_return"])
+            chosen[f"{method}|best|{k}"] = {**best, "sampler_choice": "best on validation"}
+    path = args.out / "selected.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(chosen, indent=1) + "\n")
+    for c in chosen.values():
+        if "sampler_choice" not in c:
+            print(f"{c['method']:12s} {c['solver']:9s} K={c['steps']:<4d} w={c['guidance']:<4g} "
+                  f"T={c['temperature'] if c['temperature'] is not None else '-'}  validation {c['validation_return']:.3f}")
+    print(f"rl_compare select: {path}")
+    return chosen
+
+
+def _nearest(chosen: dict, method: str, solver: str, k: int) -> dict | None:
+    cands = [c for c in chosen.values() if c["method"] == method and c["solver"] == solver and "sampler_choice" not in c]
+    if not cands:
+        return None
+    return min(cands, key=lambda c: abs(math.log(c["steps"]) - math.log(k)))
+
+
+def test(args) -> None:
+    chosen = json.loads((args.out / "selected.json").read_text())
+    for method, seed in itertools.product(args.methods, args.seeds):
+        ckpt = checkpoint(method, seed, args.step, args.runs)
+        for solver in args.samplers or METHODS[method][1]:
+            for k in args.k:
+                c = _nearest(chosen, method, solver, k)
+                if c is None:
+                    continue
+                temps = [c["temperature"]] if c["temperature"] is not None else None
+                gf_evaluate(ckpt, table_path(args.out, args.kind, method, seed, args.step), seed=TEST_SEED,
+                            episodes=args.test_episodes, replan=args.replan_every, guidance=[c["guidance"]],
+                            solvers=[solver], temperatures=temps, steps=[k], dry=args.dry_run)
+
+
+def _test_cell(rows: list[dict], c: dict, k: int, replan: int) -> dict | None:
+    for r in rows:
+        if (r["solver"], r["steps"], r["guidance"], r.get("temperature"), r["replan_every"], r["seed"]) == (
+                c["solver"], k, c["guidance"], c["temperature"], replan, TEST_SEED):
+            return r
+    return None
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    n = len(values)
+    m = sum(values) / n
+    se = math.sqrt(sum((v - m) ** 2 for v in values) / (n - 1) / n) if n > 1 else float("nan")
+    return m, se
+
+
+def table(args) -> list[dict]:
+    chosen = json.loads((args.out / "selected.json").read_text())
+    out_rows = []
+    for method in args.methods:
+        tables = [rows_of(table_path(args.out, args.kind, method, s, args.step).with_suffix(".json")) for s in args.seeds]
+        for solver in METHODS[method][1] + ["best"]:
+            for k in args.k:
+                c = (_nearest(chosen, method, solver, k) if solver != "best" else
+                     min((v for v in chosen.values() if v["method"] == method and v.get("sampler_choice")),
+                         key=lambda v: abs(math.log(v["steps"]) - math.log(k)), default=None))
+                if c is None:
+                    continue
+                cells = [_test_cell(t, c, k, args.replan_every) for t in tables]
+                if any(x is None for x in cells):
+                    continue
+                m, se = mean_se([x["normalized_return_mean"] for x in cells])
+                out_rows.append({"method": method, "label": LABELS[method], "sampler": solver,
+                                 "solver": c["solver"], "steps": k, "nfe_per_plan": cells[0]["nfe_per_plan"],
+                                 "guidance": c["guidance"], "temperature": c["temperature"],
+                                 "return_mean": m, "return_se": se, "seeds": len(cells),
+                                 "per_seed": [x["normalized_return_mean"] for x in cells],
+                                 "episode_se": [x["normalized_return_se"] for x in cells],
+                                 "ms_per_plan": sum(x["ms_per_plan"] for x in cells) / len(cells),
+                                 "dataset_normalized_return": cells[0]["dataset_normalized_return"],
+                                 "episodes": cells[0]["episodes"], "replan_every": args.replan_every,
+                                 "step": args.step, "selected_on": f"validation episodes (seed {VAL_SEED}), "
+                                 f"K={c['steps']}"})
+    if not out_rows:
+        sys.exit("rl_compare table: no test rows yet (run: rl_compare.py test)")
+    from gf.results import format_table, write_table
+
+    prefix = args.out / f"table_{args.kind}_step{args.step}"
+    write_table(out_rows, prefix)
+    best = [r for r in out_rows if r["sampler"] == "best"]
+    print(format_table(out_rows, ["label", "sampler", "solver", "steps", "guidance", "temperature", "return_mean",
+                                  "return_se", "ms_per_plan"]))
+    speed = speedup(best)
+    if speed:
+        (args.out / f"speedup_{args.kind}_step{args.step}.json").write_text(json.dumps(speed, indent=1) + "\n")
+        print(json.dumps(speed, indent=1))
+    plot(out_rows, args.out / f"return_vs_nfe_{args.kind}_step{args.step}.png")
+    return out_rows
+
+
+def speedup(best: list[dict]) -> dict | None:
+    """The smallest flow K reaching DDPM-v's best mean return, against DDPM-v's K (NFE and time ratios)."""
+    diff = [r for r in best if r["method"] == "ddpm_v"]
+    flow = sorted((r for r in best if r["method"] == "flow"), key=lambda r: r["nfe_per_plan"])
+    if not diff or not flow:
+        return None
+    target = max(diff, key=lambda r: r["return_mean"])
+    reach = next((r for r in flow if r["return_mean"] >= target["return_mean"]), None)
+    out = {"ddpm_v_best": {k: target[k] for k in ("steps", "solver", "return_mean", "return_se", "nfe_per_plan",
+                                                   "ms_per_plan")},
+           "flow_best": {k: max(flow, key=lambda r: r["return_mean"])[k] for k in ("steps", "solver", "return_mean",
+                                                                                  "return_se")}}
+    if reach is None:
+        out["flow_reaching_it"] = None
+        out["note"] = "no flow K reaches DDPM-v's best mean return"
+    else:
+        out["flow_reaching_it"] = {k: reach[k] for k in ("steps", "solver", "return_mean", "return_se", "nfe_per_plan",
+                                                         "ms_per_plan")}
+        out["nfe_speedup"] = target["nfe_per_plan"] / reach["nfe_per_plan"]
+        out["time_speedup"] = target["ms_per_plan"] / reach["ms_per_plan"]
+    return out
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    from gf.plotting import _mpl
+
+    plt = _mpl()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    data = rows[0]["dataset_normalized_return"]
+    for ax, which in zip(axes, ("best", "all")):
+        for method in dict.fromkeys(r["method"] for r in rows):
+            for sampler in (["best"] if which == "best" else METHODS[method][1]):
+                sub = sorted((r for r in rows if r["method"] == method and r["sampler"] == sampler),
+                             key=lambda r: r["nfe_per_plan"])
+                if not sub:
+                    continue
+                label = LABELS[method] + ("" if which == "best" else f" {sampler}")
+                ax.errorbar([r["nfe_per_plan"] for r in sub], [r["return_mean"] for r in sub],
+                            yerr=[r["return_se"] for r in sub], marker="o", capsize=3, label=label)
+        ax.axhline(data, color="gray", ls="--", lw=0.8, label="dataset average")
+        ax.set_xscale("log")
+        ax.set_xlabel("NFE per plan")
+        ax.set_ylabel("normalized return (test episodes)")
+        ax.set_title("best sampler per K (chosen on validation)" if which == "best" else "every sampler", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"rl_compare: {path}")
+
+
+def curves(args) -> None:
+    """Return vs training step for each method at its best sampler of ``--k`` (chosen on validation at ``--step``)."""
+    chosen = json.loads((args.out / "selected.json").read_text())
+    for method, seed in itertools.product(args.methods, args.seeds):
+        k = args.k[0] if method.startswith("flow") else args.k[-1]
+        c = min((v for v in chosen.values() if v["method"] == method and v.get("sampler_choice")),
+                key=lambda v: abs(math.log(v["steps"]) - math.log(k)), default=None)
+        if c is None:
+            continue
+        for step in args.steps:
+            ckpt = checkpoint(method, seed, step, args.runs)
+            temps = [c["temperature"]] if c["temperature"] is not None else None
+            gf_evaluate(ckpt, args.out / "curves" / f"{method}_s{seed}", seed=TEST_SEED, episodes=args.test_episodes,
+                        replan=args.replan_every, guidance=[c["guidance"]], solvers=[c["solver"]], temperatures=temps,
+                        steps=[k], dry=args.dry_run)
+
+
+def walker(args) -> None:
+    """walker2d-medium (made data): the flow's K = 10 cell and DDPM-v's K = 100 cell, each with the sampler and
+    setting chosen on hopper's validation episodes (no walker2d-specific tuning), on walker2d's test episodes."""
+    chosen = json.loads((args.out / "selected.json").read_text())
+    for method, run, k in (("flow", "walker2d_medium_flow_cpu", 10), ("ddpm_v", "walker2d_medium_diffusion_v_cpu", 100)):
+        c = min((v for v in chosen.values() if v["method"] == method and v.get("sampler_choice")),
+                key=lambda v: abs(math.log(v["steps"]) - math.log(k)), default=None)
+        if c is None:
+            sys.exit(f"rl_compare walker: no selection for {method} (run select first)")
+        folder = args.runs / run / "checkpoints"
+        found = sorted(folder.glob(f"*-step={args.step}.ckpt"))
+        if not found:
+            raise FileNotFoundError(f"no step={args.step} checkpoint in {folder} (tools/rl_results.sh walker trains it)")
+        temps = [c["temperature"]] if c["temperature"] is not None else None
+        gf_evaluate(found[0], args.out / "walker" / method, seed=TEST_SEED, episodes=args.test_episodes,
+                    replan=args.replan_every, guidance=[c["guidance"]], solvers=[c["solver"]], temperatures=temps,
+                    steps=[k], dry=args.dry_run)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("command", choices=("validate", "select", "test", "table", "curves", "walker"))
+    p.add_argument("--methods", nargs="+", default=["flow", "ddpm_v", "ddpm_eps"], choices=sorted(METHODS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--step", type=int, default=16000, help="training step of the checkpoints (default 16000)")
+    p.add_argument("--steps", default="2000,4000,8000,16000", help="curves: training steps")
+    p.add_argument("--k", default="10", help="comma-separated sampling steps K")
+    p.add_argument("--samplers", default=None, help="test: comma-separated samplers (default: the method's)")
+    p.add_argument("--replan-every", type=int, default=4)
+    p.add_argument("--val-episodes", type=int, default=10)
+    p.add_argument("--test-episodes", type=int, default=20)
+    p.add_argument("--kind", default="test", help="test/table: the table family (test; test_replan1 ...)")
+    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "d4rl")
+    p.add_argument("--out", type=Path, default=ROOT / "results" / "rl" / "compare")
+    p.add_argument("--dry-run", action="store_true", help="print the gf evaluate commands only")
+    args = p.parse_args(argv)
+    args.k = [int(v) for v in str(args.k).replace(" ", ",").split(",") if v]
+    args.steps = [int(v) for v in args.steps.split(",") if v]
+    args.samplers = args.samplers.split(",") if args.samplers else None
+    {"validate": validate, "select": select, "test": test, "table": table, "curves": curves,
+     "walker": walker}[args.command](args)
+
+
+if __name__ == "__main__":
+    main()
