@@ -14,7 +14,7 @@ trainer:
   devices: 8
   num_nodes: 1
   strategy: ddp
-  precision: bf16-mixed
+  precision: auto  # bf16-mixed on GPUs with bf16 (A100, H100), 32-true on those without (V100)
   max_steps: 1000000
   max_epochs: -1
   log_every_n_steps: 100

@@ -209,6 +209,23 @@ def _trajectories(name: str, arrays: dict[str, np.ndarray],
                         timeout=timeout, source=name, **kw)
 
 
+def missing_dataset_message(path: str) -> str:
+    """One line for a D4RL file that is not there: the command that makes one here, and where real data come from."""
+    import re
+
+    name = os.path.basename(path)
+    m = re.match(r"(hopper|walker2d|halfcheetah)-(medium-replay|medium-expert|medium|expert)-s(\d+)\.hdf5$", name)
+    env = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
+    make = (f"python tools/make_d4rl_dataset.py --env {env[m.group(1)]} --kind {m.group(2)} --seed {m.group(3)} "
+            f"--transitions 200000 --out {path}" if m else
+            f"python tools/make_d4rl_dataset.py --env Hopper-v5 --kind medium --seed 0 --out {path}")
+    minari = f"; for a Minari dataset write path='{MINARI_PREFIX}{path}'" if "/" in path and "." not in path else ""
+    return (f"{path}: no such file. Make one here with `{make}` (a PPO behaviour policy in gymnasium MuJoCo, about 5 "
+            "minutes on 2 cores), or give a real D4RL file (hopper-medium-v2.hdf5 etc., from the D4RL datasets) or a "
+            "Minari dataset id (path='minari:mujoco/hopper/medium-v0', pip install -e '.[minari]') with "
+            f"--data.init_args.path{minari}")
+
+
 def read_d4rl_hdf5(path: str) -> Trajectories:
     """Read a D4RL-layout HDF5 file (``next_observations`` and ``infos/*`` are ignored, except the optional
     ``infos/cut`` of ``tools/make_d4rl_dataset.py``: an episode whose last step it flags is not complete), with
@@ -216,8 +233,7 @@ def read_d4rl_hdf5(path: str) -> Trajectories:
     import h5py
 
     if not os.path.exists(path):
-        hint = f" (for a Minari dataset write path='{MINARI_PREFIX}{path}')" if "/" in path and "." not in path else ""
-        raise FileNotFoundError(f"{path}: no such file{hint}")
+        raise FileNotFoundError(missing_dataset_message(path))
     try:
         f = h5py.File(path, "r")
     except OSError as e:

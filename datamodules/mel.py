@@ -216,7 +216,12 @@ def read_manifest(path: str | os.PathLike, textgrid_dir: str | None = None) -> l
     """The utterances of a JSON-lines manifest (module docstring); every error names the file and the line."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such manifest file")
+        folder = os.path.dirname(path) or "."
+        raise FileNotFoundError(
+            f"{path}: no such manifest file. Make an eSpeak NG corpus here with `python tools/make_tts_corpus.py "
+            f"--out {folder}` (it writes {os.path.join(folder, 'manifest.jsonl')} and the audio; about 5 minutes on 2 "
+            "cores), or write a JSON-lines manifest of real speech (LibriSpeech / LibriTTS with Montreal Forced "
+            "Aligner TextGrids: give --data.init_args.textgrid_dir; docs/tts.md) and pass --data.init_args.manifest")
     base = os.path.dirname(os.path.abspath(path))
     utts: list[Utterance] = []
     first_line: dict[str, int] = {}

@@ -139,7 +139,10 @@ def read_shard(url: str) -> Iterator[dict[str, Any]]:
             raise ShardError(exn.args[0]) from exn.__cause__
         reason = str(exn.args[0]).split(" @ ")[0] if exn.args else type(exn).__name__
         if isinstance(exn, OSError) and not isinstance(exn, tarfile.TarError):
-            raise ShardError(f"shard {url} cannot be opened: {type(exn).__name__}: {exn}") from exn
+            hint = ("; make shards with python tools/images_to_shards.py (from downsampled-ImageNet npz files or a "
+                    "folder of images) and give their brace pattern as --data.init_args.shards"
+                    if isinstance(exn, FileNotFoundError) else "")
+            raise ShardError(f"shard {url} cannot be opened: {type(exn).__name__}: {exn}{hint}") from exn
         raise ShardError(f"shard {url} is not a readable tar file (truncated or not a tar?): "
                          f"{type(exn).__name__}: {reason}") from exn
 

@@ -43,8 +43,9 @@ from gf.errors import reporting_errors
 from gf.hardware import check_hardware
 from gf.module import GuidedFlowModule
 from gf.parsing import OneLineArgumentParser, int_list, positive_int
+from gf.trainer import GFTrainer
 
-__all__ = ["GFCLI", "main", "sample_main", "evaluate_main"]
+__all__ = ["GFCLI", "main", "sample_main", "evaluate_main", "sample_parser", "evaluate_parser", "task_sample_parser"]
 
 
 class GFCLI(LightningCLI):
@@ -62,6 +63,7 @@ class GFCLI(LightningCLI):
             parser_kwargs=parser_kwargs,
             save_config_kwargs={"overwrite": True},
             parser_class=kwargs.pop("parser_class", GFArgumentParser),  # one-line config errors
+            trainer_class=kwargs.pop("trainer_class", GFTrainer),  # precision: auto
             args=args,
             **kwargs,
         )
@@ -112,6 +114,19 @@ class GFCLI(LightningCLI):
         if ckpt_path and Path(ckpt_path).exists():
             read_checkpoint(ckpt_path, map_location="cpu", mmap=True)
 
+    def _run_subcommand(self, subcommand: str) -> None:
+        """Run ``fit`` / ``validate`` / ...; a run that fails before its first optimizer step removes the folders it
+        made that hold nothing of use (the logger's version folder with an empty event file, the run folder)."""
+        root = Path(self.trainer.default_root_dir).resolve()
+        first_new = next((p for p in [*reversed(root.parents), root] if not p.exists()), None)
+        before = {p for p in root.rglob("*")} if root.exists() else set()
+        try:
+            return super()._run_subcommand(subcommand)
+        except BaseException:
+            if getattr(self.trainer, "global_step", 1) == 0:
+                _remove_empty_new(root, before, first_new)
+            raise
+
     def instantiate_trainer(self, **kwargs):
         """The trainer, with :class:`gf.checkpoint_io.AtomicCheckpointIO` (atomic saves, safe loads) unless the
         config gives a CheckpointIO plugin (or a strategy object with one) of its own."""
@@ -119,6 +134,30 @@ class GFCLI(LightningCLI):
         kwargs["plugins"] = with_atomic_checkpoint_io(kwargs.get("plugins", config.get("plugins")),
                                                       kwargs.get("strategy", config.get("strategy")))
         return super().instantiate_trainer(**kwargs)
+
+
+def _remove_empty_new(root: Path, before: set, first_new: Path | None) -> None:
+    """Remove what a failed run made under ``root`` that holds nothing but TensorBoard event files and the saved
+    config (never a checkpoint, never anything that was there before), and the new folders above it."""
+    if not root.exists():
+        return
+    useless = ("events.out.tfevents.", "config.yaml", "hparams.yaml")
+    new = [p for p in root.rglob("*") if p not in before]
+    if any(p.is_file() and not p.name.startswith(useless) for p in new):
+        return  # the run wrote something of its own: keep it all
+    for p in sorted(new, key=lambda q: len(q.parts), reverse=True):
+        if p.is_file():
+            p.unlink()
+        elif p.is_dir() and not any(p.iterdir()):
+            p.rmdir()
+    if first_new is not None:
+        d = root
+        while True:
+            if d.exists() and d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+            if d == first_new or d.parent == d:
+                break
+            d = d.parent
 
 
 def sample_parser() -> argparse.ArgumentParser:
@@ -178,8 +217,7 @@ def sample_main(argv: Sequence[str]) -> dict:
     if task_cls is not None:  # a task's own sampler, e.g. gf sample --task tts --text "..."
         if not task_cls.has_sample():
             sys.exit(f"gf sample: task {task_cls.name!r} has no sampler of its own; use gf sample --ckpt CKPT")
-        parser = OneLineArgumentParser(prog=f"gf sample --task {task_cls.name}", description=task_cls.description)
-        task_cls.add_sample_arguments(parser)
+        parser = task_sample_parser(task_cls)
         return _run_task("gf sample", task_cls, _in_distributed_context(task_cls().sample), parser.parse_args(rest))
     args = sample_parser().parse_args(argv)
     with distributed_context() as ctx:  # under torchrun: the batches split across ranks, rank 0 writes
@@ -203,6 +241,8 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     if labels is None:
         n_cls = class_conditions(module)
         labels = list(range(n_cls)) if n_cls is not None else None
+    if labels is None:
+        _check_unconditional(module, ckpt, args.guidance)
     cond = torch.tensor(labels).repeat_interleave(args.num_samples) if labels is not None else None
     result = sample_sweep(module, args.guidance, cond, num_samples=args.num_samples, spec=specs[0],
                           batch_size=args.batch_size, progress="gf sample", dist=ctx)
@@ -213,10 +253,39 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     save_samples(result, out)
     png = Path(args.png) if args.png else out.with_suffix(".png")
     title = f"{type(module).__name__}, {specs[0].describe().rsplit(' w=', 1)[0]}"
-    plot_samples(result.samples, result.guidance, result.cond, png, nfe=result.nfe, title=title)
-    summary = {"samples": str(out), "png": str(png), "guidance": result.guidance, "nfe": result.nfe, **result.meta}
+    try:
+        plot_samples(result.samples, result.guidance, result.cond, png, nfe=result.nfe, title=title)
+    except ValueError as e:  # data that is neither points nor images: the samples file is the result
+        print(f"gf sample: no figure ({e}); the samples are in {out}", file=sys.stderr)
+        png = None
+    summary = {"samples": str(out), "png": None if png is None else str(png), "guidance": result.guidance,
+               "nfe": result.nfe, **result.meta}
     print(json.dumps(summary))
     return summary
+
+
+def _check_unconditional(module, ckpt, guidance) -> None:
+    """Without class labels ``gf sample`` samples the null condition: refuse guidance it cannot apply."""
+    from gf.nets.base import condition_kind
+    from gf.schedules import guidance_label
+
+    kind = condition_kind(module.net)
+    weights = [guidance_label(w) for w in guidance]
+    if kind == "none":
+        if any(w not in (0.0, 1.0) for w in weights):
+            raise ValueError(f"{ckpt}: the net ({type(module.net).__name__}) has no condition, so guidance does "
+                             f"nothing and --guidance {','.join(map(str, weights))} would label copies of one "
+                             "unconditional sample; pass --guidance 1")
+        return
+    from gf.tasks import known_tasks
+
+    if any(w != 0.0 for w in weights):
+        raise ValueError(
+            f"{ckpt}: the net ({type(module.net).__name__} in a {type(module).__name__}) takes a {kind} condition, "
+            "which gf sample --ckpt cannot build (it samples class labels, --cond); without one every sample would "
+            f"be unconditional whatever --guidance says. Use the task's sampler (gf sample --task NAME --help; tasks: "
+            f"{', '.join(known_tasks())}), gf evaluate --task NAME, or module.sample(cond=...) in Python; "
+            "--guidance 0 samples the unconditional model on purpose")
 
 
 def evaluate_main(argv: Sequence[str]):
@@ -226,9 +295,23 @@ def evaluate_main(argv: Sequence[str]):
     if task_cls is None:
         names = ", ".join(known_tasks()) or "(none installed)"
         sys.exit(f"gf evaluate: --task is required; known tasks: {names}")
+    parser = evaluate_parser(task_cls)
+    return _run_task("gf evaluate", task_cls, _in_distributed_context(task_cls().run), parser.parse_args(rest))
+
+
+def evaluate_parser(task_cls) -> argparse.ArgumentParser:
+    """The parser of ``gf evaluate --task NAME`` (the options after ``--task NAME``)."""
     parser = OneLineArgumentParser(prog=f"gf evaluate --task {task_cls.name}", description=task_cls.description)
     task_cls.add_arguments(parser)
-    return _run_task("gf evaluate", task_cls, _in_distributed_context(task_cls().run), parser.parse_args(rest))
+    return parser
+
+
+def task_sample_parser(task_cls) -> argparse.ArgumentParser:
+    """The parser of ``gf sample --task NAME`` (the options after ``--task NAME``)."""
+    parser = OneLineArgumentParser(prog=f"gf sample --task {task_cls.name}",
+                                   description=task_cls.sample_description or task_cls.description)
+    task_cls.add_sample_arguments(parser)
+    return parser
 
 
 USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...

@@ -87,7 +87,7 @@ class DiffusionModule(GuidedFlowModule):
         ddim_eps: str | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str = "32",
+        sample_precision: str | None = None,
     ) -> None:
         super().__init__(
             net=net,

@@ -14,6 +14,7 @@ import sys
 from typing import Any, Sequence
 
 from gf.errors import GFError
+from gf.precision import cpu_native_bf16  # re-exported
 
 __all__ = ["check_hardware", "wanted_devices", "available_gpus", "cpu_native_bf16"]
 
@@ -33,22 +34,6 @@ def available_gpus(accelerator: str) -> int:
     if accelerator in ("gpu", "mps") and mps is not None and mps.is_available():
         return 1
     return 0
-
-
-def cpu_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool | None:
-    """Whether this CPU has bf16 arithmetic (x86 ``avx512_bf16`` or ``amx_bf16``; ``None``: not known here).
-
-    Without it, bf16 autocast on the CPU is emulated, and can be slower than fp32.
-    """
-    try:
-        with open(cpuinfo) as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"avx512_bf16", "amx_bf16"})
-    except OSError:
-        pass
-    return None
 
 
 def wanted_devices(devices: Any) -> tuple[int | None, int]:
@@ -134,8 +119,8 @@ def check_hardware(config: Any, subcommand: str = "fit", config_files: Sequence[
             found = "no CUDA GPU" if have == 0 else f"only {have} {accelerator.upper()} device(s)"
             raise GFError(
                 f"{where} wants {wants}, but this machine has {found}; {here}; on {n_dev} GPU(s) x {nodes} "
-                f"node(s) run it as is (several nodes: torchrun or sbatch, see the README section "
-                f"'Training on many nodes')"
+                f"node(s) run it as is (several nodes: torchrun or sbatch, see docs/scale.md, 'Training on many "
+                f"nodes')"
             )
     on_cpu = accelerator == "cpu" or (accelerator == "auto" and available_gpus("gpu") == 0)
     if on_cpu and str(precision).startswith("bf16") and cpu_native_bf16() is False:
@@ -147,8 +132,8 @@ def check_hardware(config: Any, subcommand: str = "fit", config_files: Sequence[
         raise GFError(
             f"{where} wants {wants}, but this process was not started by a multi-node launcher (no WORLD_SIZE, "
             f"SLURM_NTASKS, ...), so it would wait forever for the other {nodes - 1} node(s); start one process "
-            f"per node with torchrun --nnodes {nodes} or sbatch/srun (see the README section 'Training on many "
-            f"nodes'), or run on this machine alone with {_flags([('trainer.num_nodes', 1)])}"
+            f"per node with torchrun --nnodes {nodes} or sbatch/srun (see docs/scale.md), or run on this machine "
+            f"alone with {_flags([('trainer.num_nodes', 1)])}"
             + (f" --trainer.accumulate_grad_batches {nodes * accumulate}" if isinstance(accumulate, int) else "")
             + " (the same global batch)"
         )

@@ -48,7 +48,7 @@ from gf.evaluation.spec import SampleSpec
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
-from gf.precision import check_precision, sampling_autocast
+from gf.precision import check_precision, resolve_sample_precision, sampling_autocast
 from gf.schedules import GuidanceSchedule, parse_guidance
 from gf.seeds import seed_torch, step_seed
 from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_steps, odeint
@@ -197,8 +197,10 @@ class GuidedFlowModule(LightningModule):
             ``torch.compile`` options (``{"mode": "max-autotune"}``). The first forward of each shape compiles
             (minutes on a CPU); ``bench/fast_paths.py`` reports that time and the gain. Checkpoints record it;
             ``load_from_checkpoint(path, compile=False)`` loads one uncompiled.
-        sample_precision: ``"32"`` or ``"bf16"``: the network's forwards in :meth:`sample` under bf16 autocast
-            (:mod:`gf.precision`; the solver state stays fp32). Training precision is ``trainer.precision``.
+        sample_precision: ``"32"``, ``"bf16"`` (the network's forwards in :meth:`sample` under bf16 autocast; the
+            solver state stays fp32) or ``"auto"`` (bf16 where the device runs it natively, :mod:`gf.precision`);
+            unset (``None``), it follows ``trainer.precision`` during ``gf fit`` (and the checkpoint records the
+            choice), fp32 otherwise.
         train_time: the distribution of training times: ``"uniform"`` (the paper's ``U[0, 1]``),
             ``"logit_normal:M:S"`` or ``"knots:cosine:T"`` (a cosine DDPM's noise levels on this path);
             :mod:`gf.time_sampling`. A discrete-time scheduler always trains on its own knots.
@@ -219,7 +221,7 @@ class GuidedFlowModule(LightningModule):
         sample_solver: str = "euler",
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str = "32",
+        sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
     ) -> None:
@@ -232,7 +234,8 @@ class GuidedFlowModule(LightningModule):
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} sample_solver: {e}") from None
         check_steps(sample_steps, f"{type(self).__name__} sample_steps")
-        self.sample_precision = check_precision(sample_precision, f"{type(self).__name__} sample_precision")
+        self.sample_precision = (None if sample_precision is None else
+                                 check_precision(sample_precision, f"{type(self).__name__} sample_precision"))
         if not isinstance(compile, (bool, dict)):
             raise TypeError(f"{type(self).__name__} compile must be true, false or a dict of torch.compile "
                             f"options; got {compile!r}")
@@ -533,12 +536,19 @@ class GuidedFlowModule(LightningModule):
         if dm is not None:
             self.data_class = f"{type(dm).__module__}.{type(dm).__qualname__}"
             self.data_state = dm.state_dict() or None
+        if self.sample_precision is None:  # unset: sample as the trainer trains (recorded in the checkpoint)
+            self.sample_precision = "bf16" if str(self.trainer.precision).startswith("bf16") else "32"
+            if "sample_precision" in self.hparams:
+                self.hparams["sample_precision"] = self.sample_precision
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["gf_data_shape"] = list(self.data_shape) if self.data_shape is not None else None
         checkpoint["gf_train_state"] = {"nonfinite_skipped": self.nonfinite_skipped, "rng_seed": self.rng_seed}
         if self.data_class is not None:  # where Lightning's copy of the DataModule state is (gf.evaluation.data)
             checkpoint["gf_datamodule"] = self.data_class
+        if self._trainer is not None:  # what precision: auto chose (gf.trainer.GFTrainer)
+            checkpoint["gf_precision"] = {**getattr(self.trainer, "gf_precision", {}),
+                                          "trainer": str(self.trainer.precision), "sample": self.sample_precision}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # a checkpoint of another model or shape: one line naming the keys, before load_state_dict's traceback
@@ -567,18 +577,26 @@ class GuidedFlowModule(LightningModule):
 
     # --- sampling ----------------------------------------------------------------------------------------------
 
+    def _param_device(self) -> torch.device:
+        p = next(self.parameters(), None)
+        return p.device if p is not None else torch.device("cpu")
+
     def default_spec(self) -> SampleSpec:
         """How this module samples when a call says nothing else: its ``sample_*`` arguments (the checkpoint's)."""
         return SampleSpec(solver=self.sample_solver, steps=self.sample_steps, guidance=self.sample_guidance,
-                          precision=self.sample_precision)
+                          precision=resolve_sample_precision(self.sample_precision, self._param_device()))
 
     def resolve_spec(self, spec: SampleSpec | None = None, **changes: Any) -> SampleSpec:
-        """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``."""
+        """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``; a precision ``auto``
+        is resolved for this module's device (:func:`gf.precision.resolve_sample_precision`)."""
         spec = self.default_spec() if spec is None else spec
         if not isinstance(spec, SampleSpec):
             raise TypeError(f"spec must be a gf.evaluation.SampleSpec, got {type(spec).__name__}")
         given = {k: v for k, v in changes.items() if v is not None}
-        return spec.replace(**given) if given else spec
+        spec = spec.replace(**given) if given else spec
+        if spec.precision == "auto":
+            spec = spec.replace(precision=resolve_sample_precision("auto", self._param_device()))
+        return spec
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
         """The guided velocity ``(1 - w) u(x) + w u(x | y)`` (one batched forward)."""

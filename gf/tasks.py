@@ -24,6 +24,8 @@ class Task(ABC):
 
     name: str = ""
     description: str = ""
+    #: what ``gf sample --task NAME`` does (its ``--help``)
+    sample_description: str = ""
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:

@@ -83,9 +83,9 @@ def test_bf16_sampling_is_close_to_fp32_and_keeps_an_fp32_state(cls, solver):
 def test_sample_precision_default_and_errors():
     m = module(sample_precision="bf16")
     assert m.sample_precision == "bf16" and m.hparams["sample_precision"] == "bf16"
-    with pytest.raises(ValueError, match="sample_precision must be one of 32, bf16; got 'fp8'"):
+    with pytest.raises(ValueError, match="sample_precision must be one of 32, bf16, auto; got 'fp8'"):
         module(sample_precision="fp8")
-    with pytest.raises(ValueError, match="one of 32, bf16"):
+    with pytest.raises(ValueError, match="one of 32, bf16, auto"):
         m.sample(cond=torch.tensor([0]), precision="16")
     assert check_precision("32") == "32"
     with sampling_autocast("bf16", torch.device("cpu")):

@@ -1,8 +1,8 @@
-"""The README's "Your own data" example, as a user would run it: a package ``mypkg`` of their own (a DataModule
+"""The "Your own data" example of docs/extending.md, as a user would run it: a package ``mypkg`` of their own (a DataModule
 with dict batches and a dict condition, a net that reads it, a task plugin), trained with ``gf fit -c my.yaml``
 and evaluated with ``gf evaluate --task``, both as ``mypkg.tasks:MyTask`` and through a ``gf.tasks`` entry point.
 
-The files below are the README's code verbatim (the README section is written from these strings).
+The files below are that guide's code verbatim (the guide is written from these strings).
 """
 
 import json

@@ -1,4 +1,4 @@
-"""The README's main job, for real: train toy2d with the shipped config, sample, evaluate (slow)."""
+"""The toy 2-D quick start of README.md, for real: train toy2d with the shipped config, sample, evaluate (slow)."""
 
 import json
 

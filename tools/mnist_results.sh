@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The MNIST-5k results (README "MNIST-5k results"). Train first (checkpoints every 500 steps are kept):
+# The MNIST-5k results (results/README.md "MNIST-5k results"). Train first (checkpoints every 500 steps are kept):
 #   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml; done
 #   .venv/bin/gf fit -c configs/mnist_ddpm.yaml --model.init_args.prediction v --trainer.default_root_dir runs/mnist_ddpm_v
 # then

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The controlled planner comparison (README "Offline RL: flow vs DDPM, controlled"): flow, DDPM-v and DDPM-eps on the
+"""The controlled planner comparison (results/README.md "Flow vs DDPM, controlled"): flow, DDPM-v and DDPM-eps on the
 same net, data and training steps, 3 training seeds each, every method with the same sweeps; settings chosen on
 validation episodes, numbers reported on other (test) episodes.
 

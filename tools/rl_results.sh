@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The offline-RL results (README "Offline RL"), on hopper data made here, with the CPU configs.
+# The offline-RL results (results/README.md "Offline RL"), on hopper data made here, with the CPU configs.
 #   bash tools/rl_results.sh data        # hopper medium + medium-replay (PPO 200k steps, 200k transitions; ~6 min)
 #   bash tools/rl_results.sh train       # flow + diffusion on hopper-medium, flow on hopper-medium-replay (seed 0)
 #   SEED=1 bash tools/rl_results.sh train   # another training seed (runs/d4rl/*_s1); CONFIGS="hopper_medium_flow" picks configs
@@ -11,7 +11,7 @@
 #   bash tools/rl_results.sh plan        # the plan figure (fig:hopper_traj)
 #   bash tools/rl_results.sh diffusion_v # the baseline trained with v-prediction (8k steps) at K = 5, 20, 200
 #   bash tools/rl_results.sh rtgnoise    # flow on hopper-medium: target return 0.5 / 0.9 x w 1 / 2 x noise std 0.1 / 1
-# The controlled comparison (README "Flow vs DDPM, controlled"; tools/rl_compare.py):
+# The controlled comparison (results/README.md "Flow vs DDPM, controlled"; tools/rl_compare.py):
 #   bash tools/rl_results.sh compare_train   # flow, DDPM-v, DDPM-eps (and the flow on DDPM-v's training side) x SEEDS, 16k steps
 #   bash tools/rl_results.sh compare         # validation sweep, selection, test episodes, table, speedup, figure
 #   bash tools/rl_results.sh compare_curves  # return vs training step (2k, 4k, 8k, 16k) at each method's best sampler
@@ -54,7 +54,7 @@ case "${1:-guidance}" in
   steps)
     K=${K:-1,2,5,10,20,50,100,200}
     # (the diffusion cells below were run with K in decreasing order; the order does not change a cell; their DDIM
-    # keeps the raw eps after clipping, the default then: README "Offline RL")
+    # keeps the raw eps after clipping, the default then: results/README.md "Offline RL")
     R=${STEPS_REPLAN:-4}
     $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.8 --guidance "${W_FLOW:-1.5}" \
       --steps "$K" --solver euler --noise-std 1.0 --replan-every "$R" \

@@ -1,4 +1,4 @@
-"""Aggregate `gf evaluate --task rl` tables over training seeds (README "Offline RL", 3 seeds x 20 episodes).
+"""Aggregate `gf evaluate --task rl` tables over training seeds (results/README.md "Offline RL", 3 seeds x 20 episodes).
 
     python tools/rl_seed_table.py results/rl/hopper_medium_guidance results/rl/hopper_medium_guidance_nu01 \
         --seeds 0 1 2 --out results/rl/hopper_medium_guidance_seeds

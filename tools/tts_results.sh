@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The speech results (README "Zero-shot TTS"), on the eSpeak NG corpus made here, with the CPU config.
+# The speech results (results/README.md "Zero-shot TTS"), on the eSpeak NG corpus made here, with the CPU config.
 #   bash tools/tts_results.sh data      # tools/make_tts_corpus.py -> data/tts/espeak (~2 min)
 #   bash tools/tts_results.sh train     # gf fit -c configs/tts/espeak_cpu.yaml (<= 58 min on 2 cores)
 #   bash tools/tts_results.sh wer       # WER vs w for continuation and text-only (tab:speech), with the floor,

@@ -52,7 +52,7 @@ model:
     # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
     # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha multiplies
     # the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized (|x| <= 12 in
-    # hopper-medium); 5 keeps all but the rarest values (README, "Offline RL").
+    # hopper-medium); 5 keeps all but the rarest values (results/README.md, "Offline RL").
     clip_x1: 5.0
     net:
       class_path: gf.nets.TemporalUNet

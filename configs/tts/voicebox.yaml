@@ -14,7 +14,7 @@ trainer:
   devices: 8
   num_nodes: 4
   strategy: ddp
-  precision: bf16-mixed
+  precision: auto  # bf16-mixed where the device runs bf16 natively, else 32-true
   gradient_clip_val: 0.2
   log_every_n_steps: 100
   val_check_interval: 10000

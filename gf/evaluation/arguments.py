@@ -161,7 +161,7 @@ def sampling_specs(args: argparse.Namespace, module, announce: bool = True) -> l
             for name, value in (("noise_std", nu), ("temperature", temp), ("sde_diffusion", diff)):
                 if value is not None:
                     change[name] = value
-            specs.append(base.replace(**change))
+            specs.append(module.resolve_spec(base.replace(**change)))  # precision auto: for the module's device
     return specs
 
 

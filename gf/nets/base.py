@@ -43,6 +43,10 @@ class VelocityNet(nn.Module):
         object.__setattr__(obj, "_gf_init_args", init_args)
         return obj
 
+    #: what the net is conditioned on, for tools that build conditions (``gf sample``): ``"class"`` labels, a
+    #: ``"vector"``, a ``"dict"`` of tensors, ``"none"`` or ``"unknown"``; :func:`condition_kind` reads it
+    condition: str = "unknown"
+
     @property
     def init_args(self) -> dict[str, Any]:
         return dict(self._gf_init_args)
@@ -60,3 +64,16 @@ class VelocityNet(nn.Module):
     @abstractmethod
     def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
         ...
+
+
+def condition_kind(net: nn.Module) -> str:
+    """``"class"`` (a net with a class embedding), ``"vector"``, ``"dict"``, ``"none"`` (unconditional) or
+    ``"unknown"`` (a net that does not say): what ``net(t, x, cond)`` takes as ``cond``."""
+    from gf.nets.embeddings import ClassEmbedding
+
+    if any(isinstance(m, ClassEmbedding) for m in net.modules()):
+        return "class"
+    kind = getattr(net, "condition", None)
+    if kind == "class" or (kind == "vector" and getattr(net, "cond_emb", True) is None):
+        return "none"  # a conditional architecture built without its condition
+    return kind if isinstance(kind, str) else "unknown"

@@ -30,6 +30,8 @@ class MLPVelocityNet(VelocityNet):
     every residual block.
     """
 
+    condition = "class"  # gf.nets.base.condition_kind (no class embedding: "none")
+
     def __init__(self, dim: int = 2, num_classes: int = 3, width: int = 128, depth: int = 3) -> None:
         super().__init__()
         self.dim = dim

@@ -90,6 +90,8 @@ class TemporalUNet(VelocityNet):
         kernel_size: the temporal convolution width (5 in Diffuser).
     """
 
+    condition = "vector"  # gf.nets.base.condition_kind
+
     def __init__(
         self,
         transition_dim: int,

@@ -132,6 +132,8 @@ class ADMUNet(VelocityNet):
         num_classes: number of class labels; ``None`` for an unconditional net.
     """
 
+    condition = "class"  # gf.nets.base.condition_kind (no class embedding: "none")
+
     def __init__(
         self,
         image_size: int = 64,

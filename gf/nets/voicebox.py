@@ -148,6 +148,8 @@ class VoiceboxNet(VelocityNet):
         conv_pos_kernel, conv_pos_groups: the convolutional positional embedding (Voicebox: 31, 16).
     """
 
+    condition = "dict"  # gf.nets.base.condition_kind
+
     def __init__(
         self,
         n_mels: int = 100,

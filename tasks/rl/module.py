@@ -227,7 +227,7 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str = "32",
+        sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
     ) -> None:
@@ -269,7 +269,7 @@ class DiffusionPlanner(PlannerParts, DiffusionModule):
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str = "32",
+        sample_precision: str | None = None,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,

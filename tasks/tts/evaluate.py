@@ -243,6 +243,8 @@ def _setting_tag(spec, several: bool) -> str:
 class TTSTask(Task):
     name = "tts"
     description = "Zero-shot TTS: WER vs guidance weight for continuation and text-only synthesis (tab:speech)."
+    sample_description = ("Speak a text with a TTS checkpoint, optionally in the voice of an audio prompt (zero-shot): "
+                          "a wav, its transcript file and its mel figure.")
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:

@@ -125,7 +125,7 @@ class TTSFlowModule(GuidedFlowModule):
         sample_solver: str = "midpoint",
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str = "32",
+        sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
     ) -> None:
