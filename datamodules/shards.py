@@ -478,8 +478,9 @@ class ShardImageDataModule(LightningDataModule):
         from datamodules.reference import file_fingerprint
 
         urls = self._urls(split)
+        name = f"{self.dataset_name}-{split}-c{self.channels}-{self.image_size}px"  # the decode is part of the data
         if not all(_is_local(u) for u in urls):  # remote shards: their names are all we can see without reading them
             import hashlib
 
-            return f"{self.dataset_name}-{split}-" + hashlib.sha1("|".join(urls).encode()).hexdigest()[:12]
-        return file_fingerprint(f"{self.dataset_name}-{split}", urls)
+            return f"{name}-" + hashlib.sha1("|".join(urls).encode()).hexdigest()[:12]
+        return file_fingerprint(name, urls)

@@ -116,15 +116,23 @@ class GFCLI(LightningCLI):
 
     def _run_subcommand(self, subcommand: str) -> None:
         """Run ``fit`` / ``validate`` / ...; a run that fails before its first optimizer step removes the folders it
-        made that hold nothing of use (the logger's version folder with an empty event file, the run folder)."""
+        made that hold nothing of use: the loggers' new version folders (an empty event file, the saved config) and
+        the new, then empty, folders above them up to the run folder's first new ancestor."""
         root = Path(self.trainer.default_root_dir).resolve()
         first_new = next((p for p in [*reversed(root.parents), root] if not p.exists()), None)
-        before = {p for p in root.rglob("*")} if root.exists() else set()
+        new_logs = []
+        for logger in self.trainer.loggers:
+            log_dir = getattr(logger, "log_dir", None)  # the next version's folder, not made yet
+            if log_dir and not Path(log_dir).exists():
+                new_logs.append(Path(log_dir).resolve())
         try:
             return super()._run_subcommand(subcommand)
         except BaseException:
             if getattr(self.trainer, "global_step", 1) == 0:
-                _remove_empty_new(root, before, first_new)
+                try:
+                    _remove_empty_new(new_logs, root, first_new)
+                except OSError:  # never hide the run's own error behind one of the clean-up
+                    pass
             raise
 
     def instantiate_trainer(self, **kwargs):
@@ -136,24 +144,31 @@ class GFCLI(LightningCLI):
         return super().instantiate_trainer(**kwargs)
 
 
-def _remove_empty_new(root: Path, before: set, first_new: Path | None) -> None:
-    """Remove what a failed run made under ``root`` that holds nothing but TensorBoard event files and the saved
-    config (never a checkpoint, never anything that was there before), and the new folders above it."""
-    if not root.exists():
-        return
+def _remove_empty_new(log_dirs: list[Path], root: Path, first_new: Path | None) -> None:
+    """Remove a failed run's new log folders when they hold only TensorBoard event files and the saved config (never
+    a checkpoint or anything else), then the folders above them that this run made and left empty."""
     useless = ("events.out.tfevents.", "config.yaml", "hparams.yaml")
-    new = [p for p in root.rglob("*") if p not in before]
-    if any(p.is_file() and not p.name.startswith(useless) for p in new):
-        return  # the run wrote something of its own: keep it all
-    for p in sorted(new, key=lambda q: len(q.parts), reverse=True):
-        if p.is_file():
+    for log_dir in log_dirs:
+        if not log_dir.is_dir():
+            continue
+        files = [p for p in log_dir.rglob("*") if p.is_file()]
+        if any(not p.name.startswith(useless) for p in files):
+            continue
+        for p in files:
             p.unlink()
-        elif p.is_dir() and not any(p.iterdir()):
-            p.rmdir()
-    if first_new is not None:
+        for d in sorted((p for p in log_dir.rglob("*") if p.is_dir()), key=lambda q: len(q.parts), reverse=True):
+            d.rmdir()
+        log_dir.rmdir()
+        d = log_dir.parent
+        while d != root.parent and d.is_dir() and not any(d.iterdir()) and (root in d.parents or d == root):
+            d.rmdir()
+            d = d.parent
+    if first_new is not None:  # the run folder and the folders above it that the run made, when left empty
         d = root
         while True:
-            if d.exists() and d.is_dir() and not any(d.iterdir()):
+            if d.is_dir():
+                if any(d.iterdir()):
+                    break
                 d.rmdir()
             if d == first_new or d.parent == d:
                 break

@@ -537,7 +537,11 @@ class GuidedFlowModule(LightningModule):
             self.data_class = f"{type(dm).__module__}.{type(dm).__qualname__}"
             self.data_state = dm.state_dict() or None
         if self.sample_precision is None:  # unset: sample as the trainer trains (recorded in the checkpoint)
-            self.sample_precision = "bf16" if str(self.trainer.precision).startswith("bf16") else "32"
+            requested = getattr(self.trainer, "gf_precision", {}).get("requested")
+            if requested == "auto":  # the same rule wherever the checkpoint samples (a GPU run evaluated on a CPU)
+                self.sample_precision = "auto"
+            else:
+                self.sample_precision = "bf16" if str(self.trainer.precision).startswith("bf16") else "32"
             if "sample_precision" in self.hparams:
                 self.hparams["sample_precision"] = self.sample_precision
 
@@ -593,6 +597,9 @@ class GuidedFlowModule(LightningModule):
         if not isinstance(spec, SampleSpec):
             raise TypeError(f"spec must be a gf.evaluation.SampleSpec, got {type(spec).__name__}")
         given = {k: v for k, v in changes.items() if v is not None}
+        target = given.get("solver", spec.solver)
+        if target not in ADAPTIVE_METHODS and given.get("steps", spec.steps) is None:
+            given["steps"] = self.sample_steps  # from an adaptive default to a fixed-step solver: the module's steps
         spec = spec.replace(**given) if given else spec
         if spec.precision == "auto":
             spec = spec.replace(precision=resolve_sample_precision("auto", self._param_device()))

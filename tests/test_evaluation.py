@@ -214,3 +214,61 @@ def test_periodic_eval_needs_ema_for_ema_weights(tmp_path):
         _fit(tmp_path, [Recorder(every_n_steps=2, weights="ema")])
     with pytest.raises(ValueError, match="weights must be 'ema' or 'raw'"):
         Recorder(weights="best")
+
+
+def _sampler_args(**kw):
+    import argparse
+
+    base = dict(seed=0, precision=None, solver=None, steps=None, nfe=None, noise_std=None, temperature=None,
+                sde_diffusion=None, sde_norm=None, sde_last_step=None, ddim_eps=None, clip_x1=None)
+    return argparse.Namespace(**{**base, **kw})
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"solver": ["euler"], "clip_x1": 1.0}, "--clip-x1 is read by"), ({"solver": ["ddpm"], "ddim_eps": "raw"},
+                                                                      "--ddim-eps is read by"),
+    ({"solver": ["euler"], "temperature": [0.5]}, "--temperature is read by"), ({"steps": [4], "nfe": [8]},
+                                                                                 "at most one of --steps and --nfe"),
+    ({"solver": ["dopri5"], "steps": [4]}, "adaptive"), ({"temperature": []}, "names no value"),
+])
+def test_sampler_options_no_solver_reads_are_refused(kw, match):
+    from gf.evaluation import sampling_specs
+    from gf.module import GuidedFlowModule
+    from gf.nets import MLPVelocityNet
+
+    with pytest.raises(ValueError, match=match):
+        sampling_specs(_sampler_args(**kw), GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1)))
+
+
+def test_sde_rows_record_the_clipping_it_applies():
+    a = SampleSpec(solver="sde", steps=4, clip_x1=0.1).fields()
+    assert a["clip_x1"] == 0.1 and a != SampleSpec(solver="sde", steps=4).fields()
+
+
+def test_a_spec_moves_from_an_adaptive_default_to_a_fixed_step_solver():
+    from gf.module import GuidedFlowModule
+    from gf.nets import MLPVelocityNet
+
+    m = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1), sample_solver="dopri5",
+                         sample_steps=6, data_shape=[2])
+    assert m.default_spec().steps is None and m.resolve_spec(None, solver="euler").steps == 6
+
+
+def test_tables_are_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    t = ResultTable(tmp_path / "t")
+    t.add({"v": 1}, key="k")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "t.json").stat().st_mode) == 0o666 & ~mask
+
+
+def test_acting_never_changes_the_mode_of_the_idm_in_training():
+    from gf.nets import TemporalUNet
+    from tasks.rl.module import FlowPlanner
+
+    m = FlowPlanner(TemporalUNet(5, 8, 8, (1, 2)), 5, 2, idm_hidden=16).train()
+    idm = m.inverse_dynamics()
+    assert not idm.training and m.idm.training and idm is not m.idm

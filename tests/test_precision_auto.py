@@ -43,21 +43,26 @@ def test_trainer_auto_and_the_module_following_it(monkeypatch, tmp_path, native)
     module = GuidedFlowModule(small_net())
     assert module.sample_precision is None and module.default_spec().precision == "32"  # unset, no fit: fp32
     trainer.fit(module, datamodule=Toy2DMixtureDataModule(num_train=128, num_val=32, batch_size=32))
-    assert module.sample_precision == ("bf16" if native else "32") == module.hparams["sample_precision"]
+    # precision: auto -> the module samples with auto too, resolved per device (a GPU run evaluated on a CPU)
+    assert module.sample_precision == "auto" == module.hparams["sample_precision"]
+    assert module.default_spec().precision == ("bf16" if native else "32")
     trainer.save_checkpoint(tmp_path / "x.ckpt")
     ckpt = torch.load(tmp_path / "x.ckpt", weights_only=False)
     assert ckpt["gf_precision"]["trainer"] == expect and ckpt["gf_precision"]["requested"] == "auto"
-    assert ckpt["gf_precision"]["sample"] == module.sample_precision
-    assert GuidedFlowModule.load_from_checkpoint(tmp_path / "x.ckpt").sample_precision == module.sample_precision
+    assert ckpt["gf_precision"]["sample"] == "auto"
+    assert GuidedFlowModule.load_from_checkpoint(tmp_path / "x.ckpt").sample_precision == "auto"
 
 
-def test_an_explicit_sample_precision_is_kept(tmp_path):
+def test_an_explicit_sample_precision_is_kept_and_an_explicit_trainer_is_followed(tmp_path):
     from datamodules.toy2d import Toy2DMixtureDataModule
 
-    trainer = GFTrainer(precision="32-true", accelerator="cpu", max_steps=1, logger=False, enable_progress_bar=False,
-                        enable_model_summary=False, limit_val_batches=0, default_root_dir=tmp_path)
-    module = GuidedFlowModule(small_net(), sample_precision="bf16")
-    trainer.fit(module, datamodule=Toy2DMixtureDataModule(num_train=64, num_val=32, batch_size=32))
-    assert module.sample_precision == "bf16"
+    def fit(module, precision):
+        GFTrainer(precision=precision, accelerator="cpu", max_steps=1, logger=False, enable_progress_bar=False,
+                  enable_model_summary=False, limit_val_batches=0, default_root_dir=tmp_path).fit(
+            module, datamodule=Toy2DMixtureDataModule(num_train=64, num_val=32, batch_size=32))
+        return module.sample_precision
+
+    assert fit(GuidedFlowModule(small_net(), sample_precision="bf16"), "32-true") == "bf16"
+    assert fit(GuidedFlowModule(small_net()), "32-true") == "32"
     with pytest.raises(ValueError, match="sample_precision must be one of 32, bf16, auto"):
         GuidedFlowModule(small_net(), sample_precision="16")

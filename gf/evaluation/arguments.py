@@ -20,7 +20,8 @@ from typing import Any, Sequence
 from gf.parsing import clip_value, float_list, guidance_list, positive_int_list, solver_list, str_list
 from gf.precision import SAMPLE_PRECISIONS
 
-__all__ = ["add_eval_arguments", "add_sampler_arguments", "sampling_specs", "default_out", "run_dir"]
+__all__ = ["add_eval_arguments", "add_sampler_arguments", "sampling_specs", "check_sampler_options", "default_out",
+           "run_dir"]
 
 SDE_DIFFUSION_CHOICES = ("sigma", "sbdm", "constant")
 SDE_LAST_STEP_CHOICES = ("mean", "euler", "tweedie")
@@ -84,10 +85,10 @@ def add_sampler_arguments(parser: argparse.ArgumentParser, guidance_default: Seq
                         help="the sde's deterministic last step: mean (drift only, SiT's), euler (the ODE's) or "
                              "tweedie (x1_hat); default mean")
     parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
-                        help="ddim with clip-x1: the eps a step keeps (raw: the net's, as diffusers; from_x1: "
+                        help="ddim/sde with clip-x1: the eps a step keeps (raw: the net's, as diffusers; from_x1: "
                              "re-derived from the clipped x1_hat, as ADM); default: the checkpoint's")
     parser.add_argument("--clip-x1", type=clip_value, default=None,
-                        help="ancestral/ddpm/ddim: clip x1_hat to [-C, C], or 'none'; default: the checkpoint's")
+                        help="ancestral/ddpm/ddim/sde: clip x1_hat to [-C, C], or 'none'; default: the checkpoint's")
 
 
 def _steps_of(args, solver: str) -> list[tuple[int | None, str]]:
@@ -112,12 +113,46 @@ def _steps_of(args, solver: str) -> list[tuple[int | None, str]]:
     return [(s, "") for s in steps] if steps else [(None, "")]
 
 
-def sampling_specs(args: argparse.Namespace, module, announce: bool = True) -> list:
+#: option -> the spec field it sets; an option no chosen solver reads is an error (never silently dropped)
+READ_OPTIONS = (("--temperature", "temperature"), ("--sde-diffusion", "sde_diffusion"), ("--sde-norm", "sde_norm"),
+                ("--sde-last-step", "sde_last_step"), ("--clip-x1", "clip_x1"), ("--ddim-eps", "ddim_eps"))
+
+
+def check_sampler_options(args: argparse.Namespace, solvers: Sequence[str]) -> None:
+    """Refuse options that none of ``solvers`` reads, ``--steps`` with ``--nfe``, and empty lists."""
+    from gf.evaluation.spec import SOLVER_FIELDS
+    from gf.stochastic import check_solver
+
+    for s in solvers:
+        check_solver(s)
+    if getattr(args, "steps", None) is not None and getattr(args, "nfe", None) is not None:
+        raise ValueError("give at most one of --steps and --nfe")
+    from gf.stochastic import stages_of
+
+    if getattr(args, "steps", None) and all(stages_of(s) is None for s in solvers):
+        raise ValueError(f"--steps: --solver {','.join(solvers)} is adaptive and chooses its own steps (atol/rtol)")
+    for option in ("steps", "nfe", "temperature", "noise_std", "sde_diffusion", "solver"):
+        if getattr(args, option, None) == []:
+            raise ValueError(f"--{option.replace('_', '-')} names no value")
+    reads = {f for s in solvers for f in SOLVER_FIELDS[s]}
+    for option, field in READ_OPTIONS:
+        given = getattr(args, option[2:].replace("-", "_"), None)
+        if given is not None and field not in reads:
+            users = sorted(s for s, fields in SOLVER_FIELDS.items() if field in fields)
+            raise ValueError(f"{option} is read by the {', '.join(users)} sampler(s), not by --solver "
+                             f"{','.join(solvers)}")
+    for d in getattr(args, "sde_diffusion", None) or []:
+        if d not in SDE_DIFFUSION_CHOICES:
+            raise ValueError(f"--sde-diffusion {d!r}: choose from {', '.join(SDE_DIFFUSION_CHOICES)}")
+
+
+def sampling_specs(args: argparse.Namespace, module, announce: bool = True, check: bool = True) -> list:
     """The specs the sampler options describe, from ``module.default_spec()`` (guidance left at the default: tasks
     sweep ``--guidance`` themselves), in the order solver x steps x noise std x temperature x SDE diffusion.
 
-    A rounded NFE budget is said once on stderr (``announce``). A ``--temperature`` or ``--sde-*`` option that no
-    chosen solver reads is an error naming it.
+    A rounded NFE budget is said once on stderr (``announce``). With ``check`` (the default; a caller that checked
+    the options for several checkpoints at once passes ``False``), :func:`check_sampler_options` refuses an option
+    that no chosen solver reads, and ``--steps`` with ``--nfe``.
     """
     from gf.evaluation.spec import SOLVER_FIELDS
 
@@ -134,18 +169,9 @@ def sampling_specs(args: argparse.Namespace, module, announce: bool = True) -> l
     if getattr(args, "sde_last_step", None) is not None:
         overrides["sde_last_step"] = args.sde_last_step
     base = base.replace(**overrides)
-    solvers = args.solver or [base.solver]
-    reads = {f for s in solvers for f in SOLVER_FIELDS[s]}
-    for option, field in (("--temperature", "temperature"), ("--sde-diffusion", "sde_diffusion"),
-                          ("--sde-norm", "sde_norm"), ("--sde-last-step", "sde_last_step")):
-        given = getattr(args, option[2:].replace("-", "_"), None)
-        if given is not None and field not in reads:
-            users = sorted(s for s, fields in SOLVER_FIELDS.items() if field in fields)
-            raise ValueError(f"{option} is read by the {', '.join(users)} sampler(s), not by --solver "
-                             f"{','.join(solvers)}")
-    for d in getattr(args, "sde_diffusion", None) or []:
-        if d not in SDE_DIFFUSION_CHOICES:
-            raise ValueError(f"--sde-diffusion {d!r}: choose from {', '.join(SDE_DIFFUSION_CHOICES)}")
+    solvers = args.solver or [module.sample_solver]
+    if check:
+        check_sampler_options(args, solvers)
     specs, said = [], set()
     for solver in solvers:
         fields = SOLVER_FIELDS[solver]
@@ -156,8 +182,7 @@ def sampling_specs(args: argparse.Namespace, module, announce: bool = True) -> l
             if note and announce and note not in said:
                 said.add(note)
                 print(f"gf evaluate: {note}", file=sys.stderr)
-            change: dict[str, Any] = {"solver": solver, "steps": steps if steps is not None else
-                                      (base.steps or module.sample_steps)}
+            change: dict[str, Any] = {"solver": solver, "steps": steps if steps is not None else module.sample_steps}
             for name, value in (("noise_std", nu), ("temperature", temp), ("sde_diffusion", diff)):
                 if value is not None:
                     change[name] = value

@@ -11,8 +11,10 @@ The module evaluated is put in eval mode and its previous mode is restored in a 
 raises leaves training as it was. Under DDP the other ranks wait at their next collective while rank 0 evaluates:
 keep an evaluation short next to the process group's timeout (30 minutes by default).
 
-Subclasses implement :meth:`evaluate` and log with :meth:`log_metrics` (the trainer's loggers, at the global step,
-and ``trainer.callback_metrics`` so that a ``ModelCheckpoint`` can monitor them).
+Subclasses implement :meth:`evaluate` and log with :meth:`log_metrics`: the trainer's loggers at the global step,
+and, in a single-process run, ``trainer.callback_metrics`` (so that a ``ModelCheckpoint`` can monitor them). Under DDP
+only rank 0 has the values, so they are not put there: a ``ModelCheckpoint`` monitoring them on every rank would
+wait for rank 0 or fail on the others.
 """
 
 from __future__ import annotations
@@ -110,5 +112,6 @@ class PeriodicEval(Callback):
         values = {k: float(v) for k, v in metrics.items()}
         for logger in trainer.loggers:
             logger.log_metrics(values, step=step)
-        for k, v in values.items():
-            trainer.callback_metrics[k] = torch.tensor(v)
+        if trainer.world_size == 1:
+            for k, v in values.items():
+                trainer.callback_metrics[k] = torch.tensor(v)

@@ -31,7 +31,7 @@ from gf.schedules import guidance_label, parse_guidance
 from gf.solvers import ADAPTIVE_METHODS, FIXED_STEP_SOLVERS, check_steps
 from gf.stochastic import SDE_DIFFUSIONS, SDE_LAST_STEPS, SOLVERS, STOCHASTIC_METHODS, check_solver, stages_of
 
-__all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "DDIM_EPS", "SOLVER_FIELDS"]
+__all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "DDIM_EPS", "SOLVER_FIELDS"]
 
 #: the two DDIM conventions (what eps a ``ddim`` step keeps when ``clip_x1`` clipped ``x1_hat``): diffusers', ADM's
 DDIM_EPS = ("raw", "from_x1")
@@ -43,7 +43,7 @@ SOLVER_FIELDS: dict[str, tuple[str, ...]] = {
     "ancestral": ("temperature", "clip_x1"),
     "ddpm": ("temperature", "clip_x1"),
     "ddim": ("clip_x1", "ddim_eps"),
-    "sde": ("temperature", "sde_diffusion", "sde_norm", "sde_last_step"),
+    "sde": ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step"),
 }
 _OPTIONS = ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "atol", "rtol")
 
@@ -139,6 +139,17 @@ class SampleSpec:
             if value is not None:
                 parts.append(f"{short}={value:g}" if isinstance(value, float) else f"{short}={value}")
         return " ".join(parts)
+
+
+def noise_fields(specs, batch_size: int | None, device) -> dict[str, Any]:
+    """The cell fields a stochastic sampler's results also depend on: its injected noise is drawn per batch (so the
+    batch size matters) on the model's device (CPU and CUDA generators differ); ``{}`` when every spec is
+    deterministic (their starting noise is the batch- and device-independent root stream)."""
+    import torch
+
+    if not any(getattr(s, "stochastic", False) for s in specs):
+        return {}
+    return {"batch_size": batch_size, "noise_device": torch.device(device).type}
 
 
 @dataclass(frozen=True)

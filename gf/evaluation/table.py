@@ -63,11 +63,18 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o666 & ~_umask())  # as open() would have made it (mkstemp makes it owner-only)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -137,14 +144,16 @@ class ResultTable:
             return None
         return {**row, "reused": True}
 
-    def lookup_all(self, keys: Sequence[str], need: Iterable[str] = ()) -> list[dict] | None:
+    def lookup_all(self, keys: Sequence[str], need: Iterable[str] = (), accept=None) -> list[dict] | None:
         """Earlier rows of every key of ``keys`` (a cell's rows, e.g. one per guidance weight), or ``None`` when
-        any is missing; the decision is the same on every rank."""
+        any is missing or ``accept(row)`` (judged on rank 0) refuses one; the decision is the same on every rank."""
         need = list(need)
         if not all(k in self._done_keys for k in keys):
             return None
         rows = [self.lookup(k, need) for k in keys]
         missing = any(r is None for r in rows)
+        if self.ctx.is_main and not missing and accept is not None:
+            missing = not all(accept(r) for r in rows)
         missing = broadcast_from_rank0(missing, self.ctx)
         return None if missing else rows
 

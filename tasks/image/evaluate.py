@@ -31,13 +31,15 @@ import torch
 from gf.distributed import current, gather_to_rank0
 from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, datamodule_from_checkpoint,
                            default_out, provenance, require_reference_images, sampling_specs)
+from gf.evaluation.arguments import check_sampler_options
+from gf.evaluation.spec import noise_fields
 from gf.evaluation.data import ReferenceImages
 from gf.results import ddim_convention, format_table, row_identity
 from gf.sampling import load_module, resolve_checkpoint, sweep_batches
 from gf.tasks import Task
 from tasks.image.classifier import load_classifier
 from tasks.image.metrics import (ClassifierFeatures, FeatureMoments, InceptionFeatures, agreement_counts,
-                                 frechet_distance, read_stats_file, reference_stats)
+                                 file_digest, frechet_distance, read_stats_file, reference_stats)
 
 __all__ = ["ImageTask", "method_name", "lowest_seed", "plot_sweep", "series", "series_label", "default_classifier"]
 
@@ -121,14 +123,18 @@ class ImageTask(Task):
         unknown = sorted(set(metrics) - set(METRICS))
         if unknown or not metrics:
             raise ValueError(f"--metrics: unknown metric(s) {unknown}; choose from {', '.join(METRICS)}")
-        if getattr(args, "steps", None) is not None and getattr(args, "nfe", None) is not None:
-            raise ValueError("give at most one of --steps and --nfe")
         items = []
         for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
             path, _, own = item.partition("@")
             items.append((resolve_checkpoint(path), [s for s in own.split("+") if s] if own else None))
         if not items:
             raise ValueError(f"--ckpt {args.ckpt!r} names no checkpoint")
+        # the sampler options against every solver any checkpoint uses (one checkpoint's own solvers may not read
+        # an option another's do); the checkpoints' defaults count when --solver is not given
+        every = sorted({s for _, own in items for s in (own or args.solver or [])}) or None
+        self._checked = every is not None and all(own or args.solver for _, own in items)
+        if self._checked:
+            check_sampler_options(args, every)
         self.ctx = ctx = current()
         device = ctx.resolve_device(args.device)
         classifier = None
@@ -157,20 +163,28 @@ class ImageTask(Task):
             print(f"gf evaluate --task image: {len(rows)} rows in {table.json_path} and {table.csv_path}")
         return rows
 
-    def _references(self, ckpt, dm: ReferenceImages, extractors, args, device) -> tuple[dict, str]:
-        """Reference ``(mu, sigma, n)`` per extractor (on rank 0), and the reference's description for the rows."""
+    def _references(self, ckpt, dm: ReferenceImages, extractors, args, device) -> tuple[dict, str | None, dict]:
+        """Reference ``(mu, sigma, n)`` per extractor (on rank 0), the reference's description for the rows, and
+        the references' identities for the cell keys (data fingerprint; a statistics file's content hash). The data
+        are read only for the extractors that need them (``--ref-stats`` FID needs none)."""
+        from tasks.image.metrics import file_digest
+
         ctx = self.ctx
-        refs, desc = {}, f"{dm.reference_fingerprint(args.ref_split, args.ref_num)}[:{args.ref_num or 'all'}]"
+        refs, descs, ids = {}, [], {}
+        data_desc = None
         for name, ext in extractors.items():
             if name == "fid" and args.ref_stats:
-                stats = read_stats_file(args.ref_stats, ext, progress=not args.no_progress) if ctx.is_main else None
-                refs[name] = stats
-                desc_f = f"{Path(args.ref_stats).name}"
-                desc = desc_f if len(extractors) == 1 else f"fid: {desc_f}; fd: {desc}"
+                refs[name] = read_stats_file(args.ref_stats, ext, progress=not args.no_progress) if ctx.is_main else None
+                ids[name] = f"{Path(args.ref_stats).name}:{file_digest(args.ref_stats)}"
+                descs.append(Path(args.ref_stats).name if len(extractors) == 1 else f"fid: {Path(args.ref_stats).name}")
                 continue
+            if data_desc is None:
+                data_desc = f"{dm.reference_fingerprint(args.ref_split, args.ref_num)}[:{args.ref_num or 'all'}]"
             refs[name] = reference_stats(ext, dm, args.ref_split, args.ref_num, cache_dir(args.ref_cache),
                                          progress=not args.no_progress, ctx=ctx, device=device)
-        return refs, desc
+            ids[name] = data_desc
+            descs.append(data_desc if len(extractors) == 1 else f"{name}: {data_desc}")
+        return refs, ("; ".join(descs) or None), ids
 
     def _evaluate_checkpoint(self, ckpt: Path, own_solvers, metrics, extractors, judge, classifier, table, device,
                              args) -> None:
@@ -184,16 +198,23 @@ class ImageTask(Task):
             raise ValueError(f"--classifier {classifier} knows {judge.num_classes} classes but {ckpt}'s data has "
                              f"{num_classes}: fd and agreement need a classifier of the same data (or use --metrics "
                              "fid)")
-        refs, ref_desc = self._references(ckpt, dm, extractors, args, device)
+        refs, ref_desc, ref_ids = self._references(ckpt, dm, extractors, args, device)
         labels = torch.arange(args.num_samples) % num_classes
         sampler_args = argparse.Namespace(**vars(args))
         if own_solvers:
             sampler_args.solver = own_solvers
-        for base in sampling_specs(sampler_args, module, announce=ctx.is_main):
+        # what the metrics were computed with: each extractor's file and reference, the agreement classifier
+        judges = {name: [ext.name, ext.digest, ref_ids[name]] for name, ext in extractors.items()}
+        if judge is not None:
+            judges["agreement"] = [str(classifier.name), file_digest(classifier)]
+        for base in sampling_specs(sampler_args, module, announce=ctx.is_main, check=not self._checked):
             specs = [base.replace(guidance=w) for w in args.guidance]
-            cell = {"task": "image", "num_samples": int(labels.numel()), "reference": ref_desc}
+            cell = {"task": "image", "num_samples": int(labels.numel()), **noise_fields(specs, args.batch_size, device)}
             keys = [table.key(prov, s, **cell) for s in specs]
-            cached = table.lookup_all(keys, need=metrics)
+            # a row is reused when it holds every metric asked for, each computed with the same extractor file and
+            # reference (a row of more metrics serves a run that asks for fewer)
+            cached = table.lookup_all(keys, need=metrics, accept=lambda r: all(
+                (r.get("metrics_by") or {}).get(m) == judges[m] for m in metrics))
             if cached is not None:
                 table.add_reused(cached)
                 continue
@@ -220,7 +241,8 @@ class ImageTask(Task):
                 counts = [c for p in parts for c in p[2][k]]
                 n = sum(m for _, m in counts)
                 nfe = counts[0][0] if len({c for c, _ in counts}) == 1 else sum(c * m for c, m in counts) / n
-                row = {"method": method, "nfe": nfe, **spec.fields(), **prov, **cell}
+                row = {"method": method, "nfe": nfe, **spec.fields(), **prov, **cell, "reference": ref_desc,
+                       "metrics_by": judges}
                 for name, ext in extractors.items():
                     merged = FeatureMoments.merged([p[0][k][name] for p in parts])
                     row[name] = frechet_distance(ext, refs[name], merged)

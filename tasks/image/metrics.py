@@ -45,6 +45,17 @@ def to_three_channels(x: Tensor) -> Tensor:
     return x
 
 
+def file_digest(path: str | Path) -> str:
+    """A short SHA-256 of a file's bytes (the identity of a feature extractor or statistics file in result keys)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
 class InceptionFeatures(nn.Module):
     """Pool3 features (2048-d) of the TorchScript FID InceptionV3, for images in [-1, 1]."""
 
@@ -55,6 +66,7 @@ class InceptionFeatures(nn.Module):
         self.path = Path(path) if path is not None else default_inception_path()
         self.model = torch.jit.load(str(self.path), map_location="cpu").eval()
         self.name = f"inception:{self.path.name}"
+        self.digest = file_digest(self.path)
 
     @torch.no_grad()
     def forward(self, x: Tensor) -> Tensor:
@@ -76,6 +88,7 @@ class ClassifierFeatures(nn.Module):
         self.classifier, meta = load_classifier(path)
         self.num_features = self.classifier.feature_dim
         self.name = f"classifier:{Path(path).name}"
+        self.digest = file_digest(path)
         self.meta = meta
 
     @torch.no_grad()

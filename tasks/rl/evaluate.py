@@ -203,7 +203,9 @@ class RLTask(Task):
             settings = PlanSettings(spec=spec, rtg=rtg, replan_every=args.replan_every, warm_start=args.warm_start)
             cell = {"task": "rl", "env": env_id, "episodes": args.episodes, "rtg": rtg,
                     "replan_every": args.replan_every, "warm_start": args.warm_start,
-                    "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores, "envs": envs}
+                    "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores, "envs": envs,
+                    # the plans' noise (starting and injected) is drawn on the model's device
+                    "noise_device": next(module.parameters()).device.type}
             key = table.key(prov, spec, **cell)
             reused = table.lookup(key)
             if reused is not None:

@@ -188,10 +188,11 @@ class PlannerParts:
         return {"state_dict": self.state_dict(), "idm_best": self.idm_best}
 
     def inverse_dynamics(self) -> InverseDynamics:
-        """The IDM for acting, in eval mode: the best-validation weights when validation ran, else the current ones."""
-        idm = self.idm
+        """The IDM for acting, in eval mode: the best-validation weights when validation ran, else the current ones.
+
+        Always a copy, so acting (a rollout during training) never changes the mode of the IDM being trained."""
+        idm = copy.deepcopy(self.idm)
         if self.idm_best is not None:
-            idm = copy.deepcopy(self.idm)
             idm.load_state_dict(self.idm_best)
         return idm.eval()
 

@@ -19,6 +19,7 @@ from datamodules.toy2d import GaussianMixture2D
 from gf.distributed import current
 from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, datamodule_from_checkpoint,
                            default_out, provenance, sampling_specs)
+from gf.evaluation.spec import noise_fields
 from gf.results import format_table
 from gf.sampling import load_module, resolve_checkpoint, sample_sweep
 from gf.tasks import Task
@@ -72,7 +73,8 @@ class Toy2DTask(Task):
                                                                              mixture.std]}
         for base in sampling_specs(args, module, announce=ctx.is_main):
             specs = [base.replace(guidance=w) for w in args.guidance]
-            keys = [table.key(prov, s, **cell) for s in specs]
+            keys = [table.key(prov, s, **cell, **noise_fields(specs, 1024, ctx.resolve_device(args.device)))
+                    for s in specs]
             cached = table.lookup_all(keys)
             if cached is not None:
                 table.add_reused(cached)

@@ -41,6 +41,7 @@ from gf.distributed import current, gather_ordered, split_indices
 from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, default_out, progress, provenance,
                            sampling_specs)
 from gf.evaluation.provenance import data_digest
+from gf.evaluation.spec import noise_fields
 from gf.results import format_table
 from gf.sampling import load_module, resolve_checkpoint
 from gf.seeds import eval_seed, generator
@@ -385,7 +386,8 @@ class TTSTask(Task):
                 others[it.index] = cand[it.index % len(cand)] if cand else None
         table = ResultTable(out, resume=args.resume, ctx=ctx)
         settings = [base.replace(guidance=w) for base in specs for w in args.guidance]
-        keys = [table.key(prov, spec, **cell) for spec in settings]
+        device = next(module.parameters()).device
+        keys = [table.key(prov, spec, **cell, **noise_fields([spec], args.batch_size, device)) for spec in settings]
         todo = []
         for spec, key in zip(settings, keys):
             reused = table.lookup(key)
