@@ -67,7 +67,7 @@ def checkpoint(method: str, seed: int, step: int, runs: Path) -> Path:
 
 def gf_evaluate(ckpt: Path, out: Path, *, seed: int, episodes: int, replan: int, guidance, solvers, temperatures,
                 steps, dry: bool = False) -> None:
-    cmd = [str(ROOT / ".venv" / "bin" / "gf"), "evaluate", "--task", "rl", "--ckpt", str(ckpt), "--seed", str(seed),
+    cmd = [sys.executable, "-m", "gf.cli", "evaluate", "--task", "rl", "--ckpt", str(ckpt), "--seed", str(seed),
            "--episodes", str(episodes), "--replan-every", str(replan), "--rtg", "0.8", "--noise-std", "1.0",
            "--guidance", ",".join(map(str, guidance)), "--solver", ",".join(solvers), "--steps",
            ",".join(map(str, steps)), "--out", str(out), "--resume", "--no-progress"]
