@@ -2,13 +2,13 @@
 
     python bench/main_job.py --threads 2                 # every variant, interleaved; writes bench/results/main_job.*
 
-The main job is ``gf fit -c configs/mnist_fmot.yaml`` (2,000 steps of batch 64 on MNIST-5k, 32x32). A variant changes
+The main job is ``gf fit -c configs/mnist_fmot.yaml`` (2,000 steps of batch 64 on MNIST-5k, 32x32). A variant sets
 the ADM U-Net's width, depth (res blocks per level), attention resolutions or dropout; the rest (data, optimizer,
 EMA, the flow) is the shipped config. For each variant: parameters, forward FLOPs of a batch (linear and
 convolution layers, counted by hooks; a training step is about 3x that), and the median wall and process-CPU time of
 a training step (forward, backward, Adam) under the precision ``auto`` picks on this machine, measured interleaved
 after warm-up. The quality of a variant is measured by training it (``gf fit`` with the same overrides) and scoring
-it (``tools/mnist_results.sh mainjob``); this script only prices it.
+it (``VARIANT=name tools/mnist_results.sh mainjob``); this script only prices it.
 """
 
 from __future__ import annotations
@@ -25,15 +25,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import RESULTS, build_module, machine, set_threads, write_results  # noqa: E402
 from bench.timing import interleaved_clocks  # noqa: E402
 
-#: name -> overrides of the net's init args (configs/mnist_fmot.yaml's ADM U-Net: 16 channels, 2 res blocks per
-#: level, multipliers 1,2,4, attention at 8x8, dropout 0.1)
+#: name -> the ADM U-Net's init args that differ between variants (the rest is configs/mnist_fmot.yaml's net: 16
+#: channels, multipliers 1,2,4, attention at 8x8). ``res1_nodrop`` is the shipped net (1 res block per level, no
+#: dropout); ``res2_drop`` is the net the MNIST results tables were made with (2 res blocks, dropout 0.1).
 VARIANTS = {
-    "shipped": {},
-    "res1": {"num_res_blocks": 1},
+    "res2_drop": {"num_res_blocks": 2, "dropout": 0.1},
     "res1_nodrop": {"num_res_blocks": 1, "dropout": 0.0},
-    "nodrop": {"dropout": 0.0},
-    "res1_noattn": {"num_res_blocks": 1, "attention_resolutions": []},
-    "ch12_res1": {"model_channels": 12, "num_res_blocks": 1, "num_head_channels": 24},
+    "res1_drop": {"num_res_blocks": 1, "dropout": 0.1},
+    "res2_nodrop": {"num_res_blocks": 2, "dropout": 0.0},
+    "res1_noattn": {"num_res_blocks": 1, "dropout": 0.0, "attention_resolutions": []},
+    "ch12_res1": {"model_channels": 12, "num_res_blocks": 1, "dropout": 0.0, "num_head_channels": 24},
 }
 
 

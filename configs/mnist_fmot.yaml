@@ -55,11 +55,13 @@ model:
         image_size: 32
         in_channels: 1
         model_channels: 16
-        num_res_blocks: 2
+        # 1 res block per level and no dropout: a 1.86x faster step than 2 blocks with dropout 0.1, with the same domain
+        # FD and class agreement (bench/README.md "The main job"; the results tables used 2 and 0.1)
+        num_res_blocks: 1
         channel_mult: [1, 2, 4]
         attention_resolutions: [8]
         num_head_channels: 32
-        dropout: 0.1
+        dropout: 0.0
         num_classes: 10
     scheduler: null  # FM-OT
     p_uncond: 0.2

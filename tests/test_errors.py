@@ -377,7 +377,7 @@ def test_cli_imagenet_config_on_a_machine_without_8_gpus(tmp_path):
     cfg = CONFIGS / "imagenet64_fmot.yaml"
     line = error_line(gf("fit", "-c", cfg, cwd=tmp_path), "gf fit")
     assert f"{cfg} wants trainer.accelerator=gpu, trainer.devices=8 x trainer.num_nodes=1 (strategy ddp, " \
-           "precision bf16-mixed, global batch 8 x 256 = 2048)" in line
+           "precision auto, global batch 8 x 256 = 2048)" in line
     if torch.cuda.device_count() == 0:
         assert (f"gf fit -c {cfg} --trainer.accelerator cpu --trainer.devices 1 --trainer.strategy auto "
                 "--trainer.precision 32-true --data.init_args.batch_size 8") in line

@@ -254,10 +254,24 @@ def test_imagenet_configs_print(tmp_path):
         assert "model_channels: 196" in proc.stdout and "p_uncond: 0.2" in proc.stdout and "lr: 0.0001" in proc.stdout
 
 
+def test_imagenet_fmcs_config_is_the_fmot_config_with_the_cosine_scheduler():
+    """FM-CS differs from FM-OT only in its scheduler (and names): the real-shape training of FM-OT covers its net,
+    optimizer and trainer."""
+    import yaml
+
+    fmot, fmcs = (yaml.safe_load((ROOT / "configs" / f"imagenet64_{m}.yaml").read_text()) for m in ("fmot", "fmcs"))
+    assert fmcs["model"]["init_args"].pop("scheduler") == "gf.paths.CosineScheduler"
+    assert fmot["model"]["init_args"].pop("scheduler") is None
+    assert fmcs["trainer"].pop("default_root_dir") == "runs/imagenet64_fmcs"
+    fmot["trainer"].pop("default_root_dir")
+    assert fmcs == fmot
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["imagenet64_fmot", "imagenet64_fmcs", "imagenet64_ddpm"])
+@pytest.mark.parametrize("name", ["imagenet64_fmot", "imagenet64_ddpm"])
 def test_imagenet_config_trains_two_steps_on_real_shape(tmp_path, name):
-    """The full-size network and optimizer of each ImageNet-64 config, on random tensors of the real shape."""
+    """The full-size network and optimizer of the ImageNet-64 flow and diffusion configs (FM-CS: the flow's with
+    another scheduler, above), on random tensors of the real shape."""
     gf("fit", "-c", ROOT / "configs" / f"{name}.yaml", "--data", "datamodules.images.RandomImageDataModule",
        "--data.init_args.image_size", 64, "--data.init_args.num_images", 8, "--data.init_args.batch_size", 2,
        "--trainer.max_steps", 2, "--trainer.accelerator", "cpu", "--trainer.devices", 1, "--trainer.strategy", "auto",

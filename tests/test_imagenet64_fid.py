@@ -93,6 +93,8 @@ def test_imagenet64_fid_end_to_end(kind, npz_root, tmp_path):
     (stats,) = (tmp_path / "refs").glob("*.npz")
     with np.load(stats) as f:
         assert int(f["n"]) == 32 and f["mu"].shape == (2048,)
+    if kind == "shards":  # the reference statistics files below are the same for both data sources
+        return
     # the statistics of a published reference batch (ADM's VIRTUAL_imagenet64_labeled.npz has mu and sigma)
     with np.load(stats) as f:
         np.savez(tmp_path / "VIRTUAL_imagenet64_labeled.npz", mu=f["mu"], sigma=f["sigma"])

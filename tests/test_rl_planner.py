@@ -145,6 +145,7 @@ def test_best_idm_is_kept_and_saved():
     class T:
         sanity_checking = False
         world_size = 1
+        precision = "32-true"
 
     m._trainer = T()
     b1, b2 = batch(b=4), batch(b=6, valid=5)

@@ -2,6 +2,8 @@
 # The MNIST-5k results (results/README.md "MNIST-5k results"). Train first (checkpoints every 500 steps are kept):
 #   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml; done
 #   .venv/bin/gf fit -c configs/mnist_ddpm.yaml --model.init_args.prediction v --trainer.default_root_dir runs/mnist_ddpm_v
+# (the tables in results/README.md were made with the configs' earlier U-Net: add
+#  --model.init_args.net.init_args.num_res_blocks 2 --model.init_args.net.init_args.dropout 0.1 to every fit)
 # then
 #   bash tools/mnist_results.sh curves     # domain FD + class agreement vs training step, w in {1,2}, NFE 20
 #   bash tools/mnist_results.sh ddimeps    # DDPM-eps's DDIM with ADM's convention and unclipped, at step 6k
@@ -13,6 +15,10 @@
 #   bash tools/mnist_results.sh fidsweep   # sweep-sized FID (1,000 samples vs the 4,500 digits) over w
 #   bash tools/mnist_results.sh fidschedules # that FID for constant vs interval guidance at NFE 10 and 20
 #   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell; FID_N=1000: sweep size)
+#   bash tools/mnist_results.sh samplers   # FID (1,000 samples) of FM-OT's ODE (midpoint) vs stochastic samplers (ancestral,
+#                                          # sde at temperature 1), NFE 10 and 20, w = 1 and its best w = 2 (CKPT= picks the checkpoint)
+#   VARIANT=res1_nodrop bash tools/mnist_results.sh mainjob  # train a lighter main job (bench/main_job.py's VARIANTS), time
+#                                          # it, and score it: domain FD + agreement, w in {1,2}, NFE 20, sample seeds 0-2
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
 # the cells already computed (delete the .json to recompute). Outputs go to results/.
 set -euo pipefail
@@ -134,5 +140,29 @@ case "${1:-sweep}" in
         --precision "${FID_PRECISION:-bf16}" --out "results/mnist_fid$n" --resume
     done
     ;;
-  *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise" >&2; exit 2 ;;
+  samplers)
+    CK=${CKPT:-$(final fmot)}
+    $GF evaluate --task image --ckpt "$CK" --solver midpoint,ancestral,sde --guidance 1,2 --nfe 10,20 \
+      --num-samples 1000 --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" \
+      --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid1000_samplers --resume
+    ;;
+  mainjob)
+    # the main job with a lighter U-Net (VARIANT: a name in bench/main_job.py's VARIANTS; "shipped" is the config as
+    # is): gf fit's wall time goes to runs/mnist_fmot_$VARIANT/fit_seconds.txt, the score to results/mnist_mainjob
+    v=${VARIANT:?set VARIANT, e.g. VARIANT=res1_nodrop (bench/main_job.py VARIANTS)}
+    d=$RUNS/mnist_fmot_$v
+    mapfile -t over < <($PY -c "import sys; sys.path.insert(0, '.'); from bench.main_job import VARIANTS
+for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'); print(x)")
+    if ! ls "$d"/checkpoints/*-step=2000.ckpt >/dev/null 2>&1; then
+      t0=$(date +%s)
+      $GF fit -c configs/mnist_fmot.yaml --trainer.default_root_dir "$d" "${over[@]}"
+      echo $(( $(date +%s) - t0 )) > "$d/fit_seconds.txt"
+    fi
+    for seed in 0 1 2; do
+      $GF evaluate --task image --ckpt "$(ls "$d"/checkpoints/*-step=2000.ckpt | head -n 1)" --solver midpoint \
+        --guidance 1,2 --nfe 20 --num-samples 500 --metrics fd,agreement --classifier "$CLF" --seed "$seed" \
+        --out results/mnist_mainjob --resume
+    done
+    ;;
+  *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise|samplers|mainjob" >&2; exit 2 ;;
 esac
