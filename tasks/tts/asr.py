@@ -150,6 +150,7 @@ class WhisperJudge:
     """
 
     SAMPLE_RATE = 16000
+    SEED = 0  # CTranslate2's generator, reset before every transcript (see transcribe)
 
     def __init__(self, model_path: str | Path | None = None, device: str = "cpu", compute_type: str = "int8",
                  cpu_threads: int = 1, beam_size: int = 1) -> None:
@@ -199,6 +200,12 @@ class WhisperJudge:
             x = torchaudio.functional.resample(x, int(sample_rate), self.SAMPLE_RATE)
         if x.numel() == 0:
             return ""
+        import ctranslate2
+
+        # Whisper's decoding falls back to sampling (temperature 0.2, 0.4, ...) when a greedy pass fails its
+        # compression / log-prob checks; seeding CTranslate2's generator per call makes a transcript depend on
+        # the audio alone, not on what this process transcribed before (one process vs torchrun ranks)
+        ctranslate2.set_random_seed(self.SEED)
         segments, _ = self.model.transcribe(
             x.numpy(), language="en", beam_size=self.beam_size, condition_on_previous_text=False,
             vad_filter=False, without_timestamps=True)
