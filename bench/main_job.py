@@ -39,13 +39,11 @@ VARIANTS = {
 
 
 def variant_module(overrides: dict):
-    module = build_module("mnist")
-    if overrides:
-        from gf.nets import ADMUNet
+    from gf.nets import ADMUNet
 
-        args = {**module.net.init_args, **overrides}
-        torch.manual_seed(0)
-        module.net = ADMUNet(**args)
+    module = build_module("mnist")
+    torch.manual_seed(0)
+    module.net = ADMUNet(**{**module.net.init_args, **overrides})
     return module
 
 

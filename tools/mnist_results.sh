@@ -147,12 +147,15 @@ case "${1:-sweep}" in
       --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid1000_samplers --resume
     ;;
   mainjob)
-    # the main job with a lighter U-Net (VARIANT: a name in bench/main_job.py's VARIANTS; "shipped" is the config as
-    # is): gf fit's wall time goes to runs/mnist_fmot_$VARIANT/fit_seconds.txt, the score to results/mnist_mainjob
+    # the main job with one of bench/main_job.py's U-Net VARIANTS (res1_nodrop is the shipped net, res2_drop the
+    # results tables' one): gf fit's wall time goes to runs/mnist_fmot_$VARIANT/fit_seconds.txt, the score to
+    # results/mnist_mainjob
     v=${VARIANT:?set VARIANT, e.g. VARIANT=res1_nodrop (bench/main_job.py VARIANTS)}
     d=$RUNS/mnist_fmot_$v
     mapfile -t over < <($PY -c "import sys; sys.path.insert(0, '.'); from bench.main_job import VARIANTS
+if '$v' not in VARIANTS: sys.exit(f'mnist_results.sh mainjob: unknown VARIANT $v; choose from {\", \".join(VARIANTS)}')
 for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'); print(x)")
+    [ ${#over[@]} -gt 0 ] || exit 1
     if ! ls "$d"/checkpoints/*-step=2000.ckpt >/dev/null 2>&1; then
       t0=$(date +%s)
       $GF fit -c configs/mnist_fmot.yaml --trainer.default_root_dir "$d" "${over[@]}"
