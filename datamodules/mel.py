@@ -456,24 +456,63 @@ def _crop(item: dict[str, Any], max_frames: int, mode: str | None,
     return crop_item(item, start, max_frames)
 
 
+def join_items(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Items one after the other, as one utterance: frames, phones and durations concatenated (so the durations
+    still sum to the frames), texts joined by a space, ids by ``+``; the speaker is the first item's."""
+    if not items:
+        raise ValueError("join_items needs at least one item")
+    if len(items) == 1:
+        return items[0]
+    first = items[0]
+    return {**first, "x": torch.cat([it["x"] for it in items]),
+            "phone_ids": torch.cat([it["phone_ids"] for it in items]),
+            "durations": torch.cat([it["durations"] for it in items]),
+            "id": "+".join(str(it["id"]) for it in items), "text": " ".join(it["text"] for it in items)}
+
+
 class MelDataset(SeededAugmentation, Dataset):
     """Items of ``utterances`` (``crop``: ``"random"`` / ``"first"`` window of ``max_frames``, or None).
 
-    A random crop of item ``i`` is a function of the seed, the epoch and ``i``
+    ``join > 1`` (training): item ``i`` is utterance ``i`` followed by further utterances of the same speaker,
+    drawn at random without replacement, until it has at least ``max_frames`` frames or ``join`` utterances
+    (:func:`join_items`), then cropped: training sequences as long as the multi-sentence utterances a model is
+    asked to speak, and a masked span that may continue across a sentence boundary, as a continuation prompt does.
+    Nearly every joined item is then exactly ``max_frames`` long, so utterances much shorter than that are rarer
+    in training than without joining.
+
+    A random crop (and join) of item ``i`` is a function of the seed, the epoch and ``i``
     (:class:`datamodules.loaders.SeededAugmentation`), so a resumed run crops the same windows.
     """
 
     def __init__(self, features: MelFeatures, utterances: list[Utterance], max_frames: int,
-                 crop: str | None = None) -> None:
+                 crop: str | None = None, join: int = 1) -> None:
         if crop not in (None, "random", "first"):
             raise ValueError(f"crop must be 'random', 'first' or None, got {crop!r}")
+        if isinstance(join, bool) or int(join) != join or join < 1:
+            raise ValueError(f"join must be an integer >= 1 (utterances joined into one training item), got {join!r}")
         self.features, self.utterances, self.max_frames, self.crop = features, utterances, max_frames, crop
+        self.join = int(join)
+        self._by_speaker: dict[str, list[int]] = {}
+        for k, u in enumerate(utterances):
+            self._by_speaker.setdefault(u.speaker, []).append(k)
 
     def __len__(self) -> int:
         return len(self.utterances)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        return _crop(self.features.item(self.utterances[i]), self.max_frames, self.crop, self.aug_generator(i))
+        g = self.aug_generator(i)
+        item = self.features.item(self.utterances[i])
+        if self.join > 1:
+            others = [k for k in self._by_speaker[self.utterances[i].speaker] if k != i]
+            order = torch.randperm(len(others), generator=g).tolist()  # without replacement
+            parts, frames = [item], item["x"].shape[0]
+            for k in order:
+                if frames >= self.max_frames or len(parts) >= self.join:
+                    break
+                parts.append(self.features.item(self.utterances[others[k]]))
+                frames += parts[-1]["x"].shape[0]
+            item = join_items(parts)
+        return _crop(item, self.max_frames, self.crop, g)
 
 
 # ==================================================================== shards
@@ -546,7 +585,9 @@ class MelDataModule(LightningDataModule):
     utterance, and :meth:`metadata`, which is also the ``state_dict`` Lightning stores in checkpoints.
     ``shuffle_buffer`` (an addition to the shared spec) is the webdataset sample shuffle buffer of the train shards;
     ``epoch_samples`` the training samples per epoch over all ranks with shards (default: counted, heldout speakers
-    not counted), so that every rank steps ``epoch_samples // (world_size x batch_size)`` batches.
+    not counted), so that every rank steps ``epoch_samples // (world_size x batch_size)`` batches. ``join`` (> 1, a
+    manifest only) joins training utterances of one speaker into items of up to ``max_frames`` frames
+    (:class:`MelDataset`); validation and test utterances are never joined.
     """
 
     def __init__(
@@ -566,6 +607,7 @@ class MelDataModule(LightningDataModule):
         cache_mels: bool = True,
         shuffle_buffer: int = 1000,
         epoch_samples: int | None = None,
+        join: int = 1,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -593,6 +635,13 @@ class MelDataModule(LightningDataModule):
                                           or epoch_samples < 1):
             raise ValueError(f"epoch_samples must be a positive integer or null, got {epoch_samples!r}")
         self.epoch_samples = None if epoch_samples is None else int(epoch_samples)
+        if isinstance(join, bool) or int(join) != join or join < 1:
+            raise ValueError(f"join must be an integer >= 1 (training utterances of one speaker joined into one item "
+                             f"before cropping), got {join!r}")
+        if join > 1 and shards is not None:
+            raise ValueError("the option join needs a manifest (it draws further utterances of a speaker); with "
+                             "shards give join: 1")
+        self.join = int(join)
         self._splits: dict[str, list[Utterance]] | None = None
         self._meta: dict[str, Any] | None = None
         self._restored: dict[str, Any] | None = None
@@ -823,7 +872,7 @@ class MelDataModule(LightningDataModule):
             raise ValueError(f"{self.manifest}: {len(train)} training utterances, fewer than batch_size="
                              f"{self.batch_size} (drop_last=True would give no batch); lower the option batch_size")
         # shuffled by seed and resumable mid-epoch (datamodules.loaders.train_loader)
-        return train_loader(MelDataset(self.features, train, self.max_frames, crop="random"),
+        return train_loader(MelDataset(self.features, train, self.max_frames, crop="random", join=self.join),
                             batch_size=self.batch_size, seed=self.seed, num_workers=self.num_workers,
                             collate_fn=collate_mel)
 

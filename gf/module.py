@@ -53,6 +53,7 @@ from gf.schedules import GuidanceSchedule, parse_guidance
 from gf.seeds import seed_torch, step_seed
 from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_steps, odeint
 from gf.stochastic import Denoised, check_solver, path_step, sample_path
+from gf.time_grids import parse_time_grid, time_grid_label
 from gf.time_sampling import loss_weight, parse_time_sampler
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
@@ -206,6 +207,8 @@ class GuidedFlowModule(LightningModule):
             :mod:`gf.time_sampling`. A discrete-time scheduler always trains on its own knots.
         loss_weighting: ``"none"`` (the paper's) or ``"v"`` (the velocity error weighted into v-prediction's loss;
             :func:`gf.time_sampling.loss_weight`).
+        sample_time_grid: the default time grid of fixed-step sampling: ``"uniform"`` (the paper's) or
+            ``"sway:S"`` (F5-TTS's sway sampling, :mod:`gf.time_grids`).
     """
 
     def __init__(
@@ -224,6 +227,7 @@ class GuidedFlowModule(LightningModule):
         sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
+        sample_time_grid: str = "uniform",
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
@@ -260,6 +264,10 @@ class GuidedFlowModule(LightningModule):
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} sample_guidance: {e}") from None
         self.sample_steps, self.sample_solver = sample_steps, sample_solver
+        try:
+            self.sample_time_grid = time_grid_label(sample_time_grid)
+        except ValueError as e:
+            raise ValueError(f"{type(self).__name__} sample_time_grid: {e}") from None
         self.last_nfe: int | None = None
         self.nonfinite = nonfinite
         self.nonfinite_skipped = 0  # batches skipped for a non-finite loss (nonfinite="skip"), checkpointed
@@ -588,7 +596,8 @@ class GuidedFlowModule(LightningModule):
     def default_spec(self) -> SampleSpec:
         """How this module samples when a call says nothing else: its ``sample_*`` arguments (the checkpoint's)."""
         return SampleSpec(solver=self.sample_solver, steps=self.sample_steps, guidance=self.sample_guidance,
-                          precision=resolve_sample_precision(self.sample_precision, self._param_device()))
+                          precision=resolve_sample_precision(self.sample_precision, self._param_device()),
+                          time_grid=getattr(self, "sample_time_grid", "uniform"))
 
     def resolve_spec(self, spec: SampleSpec | None = None, **changes: Any) -> SampleSpec:
         """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``; a precision ``auto``
@@ -624,23 +633,31 @@ class GuidedFlowModule(LightningModule):
 
     def time_grid(self, spec: SampleSpec, like: Tensor, t_grid: Tensor | Sequence[float] | None = None) -> Tensor | None:
         """The flow times a solve visits: ``t_grid`` when given; for the path samplers on a discrete-time schedule
-        (:class:`gf.paths.DiscreteScheduler`) ``steps`` of its trained steps, evenly respaced; else ``None`` (the
-        ODE solvers' uniform grid of ``steps`` steps) for ODE methods, a uniform grid for the path samplers."""
+        (:class:`gf.paths.DiscreteScheduler`) ``steps`` of its trained steps, evenly respaced; else the spec's
+        ``time_grid`` of ``steps`` steps (:mod:`gf.time_grids`), or ``None`` for an ODE method on the uniform grid
+        (the solver's own) and for adaptive methods."""
         if t_grid is not None:
             grid = torch.as_tensor(t_grid, dtype=like.dtype, device=like.device)
             if spec.is_path_sampler and (grid.ndim != 1 or grid.numel() < 2 or not bool((grid[1:] > grid[:-1]).all())):
                 raise ValueError(f"t_grid for {spec.solver} must be a strictly increasing 1-D sequence of >= 2 times")
             return grid
+        uniform = spec.time_grid == "uniform"
         if not spec.is_path_sampler:
-            return None
+            if uniform or spec.solver in ADAPTIVE_METHODS:
+                return None
+            return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device)
         if getattr(self.scheduler, "discrete", False):  # the trained diffusion steps, respaced to `steps`
+            if not uniform:
+                raise ValueError(f"time_grid {spec.time_grid!r}: {spec.solver} on a discrete-time schedule "
+                                 f"({type(self.scheduler).__name__}) steps on its trained knots; give --time-grid "
+                                 "uniform (or the module's sample_time_grid: uniform)")
             knots = self.scheduler.num_timesteps
             if spec.steps > knots:
                 raise ValueError(f"{spec.solver} steps={spec.steps}, but the model was trained on {knots} diffusion "
                                  f"steps ({type(self.scheduler).__name__}(num_timesteps={knots})); give steps in "
                                  f"1..{knots}")
             return self.scheduler.grid(spec.steps, device=like.device, dtype=like.dtype)
-        return torch.linspace(0.0, 1.0, spec.steps + 1, dtype=like.dtype, device=like.device)
+        return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device)
 
     def _noise(self, cond: Any, num_samples: int | None, shape: Sequence[int] | None, noise_std: float,
                generator: torch.Generator | None) -> Tensor:

@@ -19,11 +19,14 @@ from gf.stochastic import SOLVERS
 
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_spec_fields_name_what_the_solver_reads(solver):
-    spec = SampleSpec(solver=solver, steps=4, temperature=0.5, clip_x1=2.0, ddim_eps="raw", sde_diffusion="sbdm")
+    spec = SampleSpec(solver=solver, steps=4, temperature=0.5, clip_x1=2.0, ddim_eps="raw", sde_diffusion="sbdm",
+                      time_grid="sway:-1")
     f = spec.fields()
+    assert "time_grid" not in spec.replace(time_grid="uniform").fields()  # the paper's grid: keys as before the field
     assert {"solver", "steps", "guidance", "seed", "precision", "noise_std"} <= set(f)
-    for name in ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "atol", "rtol"):
-        assert (f[name] is not None) == (name in SOLVER_FIELDS[solver]), name
+    for name in ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "atol", "rtol",
+                 "time_grid"):
+        assert (f.get(name) is not None) == (name in SOLVER_FIELDS[solver]), name
     # two specs that sample alike have the same fields: a temperature means nothing to euler
     if "temperature" not in SOLVER_FIELDS[solver]:
         assert spec.replace(temperature=0.9).fields() == f
@@ -35,7 +38,8 @@ def test_spec_fields_name_what_the_solver_reads(solver):
     ({"temperature": -1}, "temperature must be"), ({"noise_std": 0}, "noise_std must be"),
     ({"clip_x1": 0}, "clip_x1 must be"), ({"ddim_eps": "x"}, "ddim_eps"), ({"sde_diffusion": "x"}, "sde_diffusion"),
     ({"sde_last_step": "x"}, "sde_last_step"), ({"precision": "16"}, "precision"), ({"guidance": float("nan")}, "finite"),
-    ({"seed": 1.5}, "seed must be an integer"),
+    ({"seed": 1.5}, "seed must be an integer"), ({"time_grid": "sway:-2"}, "in \\[-1, 1\\]"),
+    ({"time_grid": "cosine"}, "expected 'uniform' or 'sway:S'"),
 ])
 def test_spec_refuses_bad_values(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -220,7 +224,7 @@ def _sampler_args(**kw):
     import argparse
 
     base = dict(seed=0, precision=None, solver=None, steps=None, nfe=None, noise_std=None, temperature=None,
-                sde_diffusion=None, sde_norm=None, sde_last_step=None, ddim_eps=None, clip_x1=None)
+                sde_diffusion=None, sde_norm=None, sde_last_step=None, ddim_eps=None, clip_x1=None, time_grid=None)
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -230,6 +234,8 @@ def _sampler_args(**kw):
     ({"solver": ["euler"], "temperature": [0.5]}, "--temperature is read by"), ({"steps": [4], "nfe": [8]},
                                                                                  "at most one of --steps and --nfe"),
     ({"solver": ["dopri5"], "steps": [4]}, "adaptive"), ({"temperature": []}, "names no value"),
+    ({"solver": ["dopri5"], "time_grid": ["sway:-1"]}, "--time-grid is read by"),
+    ({"time_grid": ["sway:3"]}, "--time-grid: .*in \\[-1, 1\\]"),
 ])
 def test_sampler_options_no_solver_reads_are_refused(kw, match):
     from gf.evaluation import sampling_specs

@@ -23,6 +23,7 @@ from datamodules.mel import (
     align_to_frames,
     collate_mel,
     crop_item,
+    join_items,
     read_manifest,
 )
 from datamodules.textgrid import read_textgrid
@@ -491,6 +492,41 @@ def test_datamodule_end_to_end(corpus):
     # denormalize inverts normalize
     mel = dm.features.log_mel(dm.utterances("train")[0])
     torch.testing.assert_close(dm.denormalize(dm.normalize(mel)), mel)
+
+
+def test_join_items_keeps_durations_equal_to_frames():
+    a, b = _item([4, 3], uid="a"), _item([2, 5, 1], uid="b")
+    j = join_items([a, b])
+    assert j["x"].shape[0] == 15 and int(j["durations"].sum()) == 15
+    assert j["phone_ids"].tolist() == a["phone_ids"].tolist() + b["phone_ids"].tolist()
+    assert j["id"] == "a+b" and j["text"] == "t t" and j["speaker"] == "s"
+    torch.testing.assert_close(j["x"][7:], b["x"])
+    assert join_items([a]) is a
+    with pytest.raises(ValueError, match="at least one"):
+        join_items([])
+
+
+def test_datamodule_join_joins_one_speakers_utterances_then_crops(corpus):
+    whole = make_dm(corpus, max_frames=10_000)
+    frames = {u.id: whole.load_item(u)["x"].shape[0] for u in whole.utterances("train")}
+    dm = make_dm(corpus, max_frames=10_000, join=3)
+    ds = dm.train_dataloader().dataset
+    items = {ds.utterances[i].id: ds[i] for i in range(len(ds))}
+    # alice has two training utterances: each item is both (no repeats), the other speakers' are alone
+    assert items["a1"]["id"] == "a1+a2" and items["a2"]["id"] == "a2+a1"
+    assert items["a1"]["x"].shape[0] == frames["a1"] + frames["a2"]
+    assert items["b1"]["id"] == "b1" and items["c2"]["id"] == "c2"
+    assert all(int(it["durations"].sum()) == it["x"].shape[0] for it in items.values())
+    # joining stops once an item has max_frames, and the crop brings it to max_frames
+    short = make_dm(corpus, max_frames=frames["a1"] - 5, join=3).train_dataloader().dataset
+    it = short[0]
+    assert it["x"].shape[0] == frames["a1"] - 5 and int(it["durations"].sum()) == it["x"].shape[0]
+    assert short[0]["x"].equal(it["x"])  # a function of the seed, the epoch and the index
+    (vb,) = list(dm.val_dataloader())
+    assert vb["id"] == ["b2"]  # validation is never joined
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="join must be an integer >= 1"):
+            MelDataModule(manifest=corpus, frontend=SMALL, join=bad)
 
 
 def test_datamodule_normalization_stats(corpus):

@@ -218,6 +218,20 @@ def test_evaluate_texts_file(run, tmp_path):
         assert said == ["The little boat drifted slowly across the lake.", "We ate warm bread by the fire."]
 
 
+def test_evaluate_stochastic_samplers_and_time_grids(run, tmp_path):
+    """ancestral / sde rows (whose keys add the batch size and noise device) and the sway grid, in one sweep."""
+    out = tmp_path / "stoch"
+    main(["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", "text-only", "--guidance", "2",
+          "--solver", "euler,ancestral,sde", "--temperature", "0.5", "--nfe", "4", "--time-grid", "uniform,sway:-1",
+          "--num-utterances", "2", "--no-progress", "--out", str(out)])
+    rows = json.loads((tmp_path / "stoch.json").read_text())
+    got = {(r["solver"], r.get("time_grid", "uniform"), r["temperature"]) for r in rows}
+    assert got == {(s, g, None if s == "euler" else 0.5) for s in ("euler", "ancestral", "sde")
+                   for g in ("uniform", "sway:-1")}
+    assert all(r["nfe"] == 4 for r in rows)
+    assert (tmp_path / "stoch_audio" / "ancestral4_T0.5_sway-1_w2" / "0000.wav").is_file()
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--mode", "nonsense"], "nonsense"),
     (["--nfe", "4", "--solver", "dopri5"], "adaptive"),

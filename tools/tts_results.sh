@@ -1,20 +1,31 @@
 #!/usr/bin/env bash
-# The speech results (results/README.md "Zero-shot TTS"), on the eSpeak NG corpus made here, with the CPU config.
+# The speech results (results/README.md "Zero-shot TTS"), on the eSpeak NG corpus made here, with the CPU recipe.
 #   bash tools/tts_results.sh data      # tools/make_tts_corpus.py -> data/tts/espeak (~2 min)
-#   bash tools/tts_results.sh train     # gf fit -c configs/tts/espeak_cpu.yaml (<= 58 min on 2 cores)
-#   bash tools/tts_results.sh wer       # WER vs w for continuation and text-only (tab:speech), with the floor,
-#                                       # RTF and speaker similarity -> results/tts/{continuation,text-only}.*
-#   bash tools/tts_results.sh short     # continuation with a 1.5 s prompt (a share of the utterance that training
-#                                       # saw: its context is at most 30% of a <= 4 s crop) -> results/tts/continuation_p1.5.*
-#   bash tools/tts_results.sh sample    # results/tts/sample.wav for a person to listen to
-# N (default: all 120 test utterances) limits the utterances per mode.
+#   bash tools/tts_results.sh train     # gf fit -c configs/tts/espeak_cpu.yaml (5,000 steps, ~85 min at the 1 step/s
+#                                       # measured; results/README.md evaluates its step-2,500 checkpoint)
+#   bash tools/tts_results.sh steps     # every saved checkpoint on 40 validation utterances -> results/tts/val/*_steps*
+#   bash tools/tts_results.sh curve     # val/wer of the WER callback (and `steps`) vs step -> results/tts/learning_curve.*
+#   bash tools/tts_results.sh tune      # the inference levers on the validation split (training speakers, held-out
+#                                       # sentences; never the test utterances) -> results/tts/val/*: w, time grid
+#                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
+#   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
+#                                       # on validation, and with the sampler chosen there -> results/tts/espeak_cpu_*
+#   bash tools/tts_results.sh bench     # RTF of the old and the new synthesis path, side by side -> bench/results/
+#   bash tools/tts_results.sh before    # the first recipe (configs/tts/espeak_cpu_2500.yaml), whose committed
+#                                       # numbers are results/tts/{continuation,text-only}.*: retrain and re-score it
+#   bash tools/tts_results.sh short     # the first recipe's continuation with a 1.5 s prompt
+#   bash tools/tts_results.sh sample    # results/tts/sample.wav for a person to listen to (the checkpoint's defaults)
+# N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (W_TEXT, W_CONT: of
+# `wer`, chosen on validation); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONWARNINGS=ignore
 GF=.venv/bin/gf
 PY=.venv/bin/python
-RUN=runs/tts/espeak_cpu
+RUN=${RUN:-runs/tts/espeak_cpu}
+W=${W:-2}
 NARG=$([ -n "${N:-}" ] && echo "--num-utterances $N" || echo "")
+VAL="--split val --no-progress $NARG"
 case "${1:-wer}" in
   data)
     $PY tools/make_tts_corpus.py --out data/tts/espeak --seed 0
@@ -22,21 +33,74 @@ case "${1:-wer}" in
   train)
     $GF fit -c configs/tts/espeak_cpu.yaml --trainer.default_root_dir "$RUN"
     ;;
+  steps)
+    # every saved checkpoint on 40 validation utterances (text-only, w = 2): the learning curve's second line (the
+    # committed tables text-only_steps_a / _b are two halves of this, run side by side)
+    for c in "$RUN"/checkpoints/epoch=*-step=*.ckpt; do
+      $GF evaluate --task tts --ckpt "$c" --split val --num-utterances 40 --mode text-only --guidance 2 --solver euler \
+        --nfe 16 --time-grid sway:-1 --no-progress --resume --out results/tts/val/text-only_steps
+    done
+    ;;
+  curve)
+    $PY tools/tts_curve.py --run "$RUN" --out results/tts/learning_curve --eval-rows results/tts/val/text-only_steps*.json
+    ;;
+  tune)
+    mkdir -p results/tts/val
+    for mode in ${MODES:-text-only continuation}; do
+      P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
+      # guidance weight (euler NFE 16 on the sway grid: the recipe's sampler)
+      $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance 1,1.5,2,2.5,3 --solver euler --nfe 16 \
+        --time-grid sway:-1 --out "results/tts/val/${mode}_w"
+      if [ "$mode" = continuation ]; then  # the continuation prompt: the sway grid against the uniform one
+        $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance "$W" --solver euler --nfe 16 \
+          --time-grid uniform --out "results/tts/val/${mode}_grid"
+        continue
+      fi
+      # time grid x NFE
+      $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver euler --nfe 8,16,32 \
+        --time-grid uniform,sway:-1 --out "results/tts/val/${mode}_grid"
+      # midpoint at NFE 16, the stochastic samplers at T = 0.5, the guidance interval (no null forward after t = 0.5)
+      $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver midpoint,ancestral,sde --nfe 16 \
+        --temperature 0.5 --time-grid sway:-1 --out "results/tts/val/${mode}_samplers"
+      $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode --guidance "interval:$W:0:0.5" --solver euler --nfe 16 \
+        --time-grid sway:-1 --out "results/tts/val/${mode}_interval"
+      # Griffin-Lim iterations (the floor is re-scored through them)
+      $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver euler --nfe 16 \
+        --time-grid sway:-1 --vocoder griffinlim:32 --out "results/tts/val/${mode}_gl32"
+    done
+    ;;
   wer)
+    for mode in ${MODES:-text-only continuation}; do
+      # w chosen on validation per mode (results/tts/val/*_w): 2.5 text-only, 2 continuation
+      WM=$([ "$mode" = text-only ] && echo "${W_TEXT:-2.5}" || echo "${W_CONT:-2}")
+      $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
+        --nfe 16 --time-grid sway:-1 $NARG --no-progress --out "results/tts/espeak_cpu_$mode"
+      # the sampler chosen on validation (ancestral, T = 0.5, at w = 2), and text-only's Euler at the recipe's w = 2
+      S=$([ "$mode" = text-only ] && echo "euler,ancestral" || echo "ancestral")
+      $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance 2 --solver "$S" \
+        --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress --resume --out "results/tts/espeak_cpu_$mode"
+    done
+    ;;
+  bench)
+    $PY bench/tts_rtf.py --ckpt "$RUN"
+    ;;
+  before)
+    $GF fit -c configs/tts/espeak_cpu_2500.yaml
     for mode in continuation text-only; do
-      $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 \
+      $GF evaluate --task tts --ckpt runs/tts/espeak_cpu_2500 --mode "$mode" --prompt-seconds 3 \
         --guidance 1.0,1.4,1.8,2.2,2.6,3.0 --nfe 32 --solver midpoint $NARG --out "results/tts/$mode"
     done
     ;;
   short)
-    $GF evaluate --task tts --ckpt "$RUN" --mode continuation --prompt-seconds 1.5 \
+    # the first recipe's continuation with a 1.5 s prompt (results/README.md, "The first recipe")
+    $GF evaluate --task tts --ckpt runs/tts/espeak_cpu_2500 --mode continuation --prompt-seconds 1.5 \
       --guidance 1.0,1.8,3.0 --nfe 32 --solver midpoint $NARG --out results/tts/continuation_p1.5
     ;;
   sample)
     $GF sample --task tts --ckpt "$RUN" --text "Flow matching with guidance speaks more clearly." \
-      --guidance 2.0 --nfe 32 --out results/tts/sample.wav
+      --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|wer|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|wer|bench|before|short|sample" >&2; exit 2
     ;;
 esac

@@ -1,20 +1,28 @@
 # Zero-shot TTS on the eSpeak NG corpus made by tools/make_tts_corpus.py: a Voicebox-style infilling guided flow
-# (FM-OT) with frame-aligned phones and a jointly trained duration model, sized for 2 CPU cores (<= 60 min).
-#   python tools/make_tts_corpus.py --out data/tts/espeak            (~1 min: 4,000 + 100 + 120 utterances)
+# (FM-OT) with frame-aligned phones and a jointly trained duration model, sized for 2 CPU cores: 5,000 steps, about
+# 85 min at the 1 step/s measured here (results/README.md evaluates its step-2,500 checkpoint; the run was cut).
+#   python tools/make_tts_corpus.py --out data/tts/espeak            (~2 min: 4,000 + 100 + 120 utterances)
 #   gf fit -c configs/tts/espeak_cpu.yaml [--data.init_args.manifest data/tts/espeak/manifest.jsonl]
-#   gf evaluate --task tts --ckpt runs/tts/espeak_cpu --mode continuation --prompt-seconds 3 \
-#       --guidance 1.0,1.4,1.8,2.2,2.6,3.0 --nfe 32 --solver midpoint --out results/tts/continuation
+#   gf evaluate --task tts --ckpt runs/tts/espeak_cpu --mode continuation,text-only --guidance 1,2 --nfe 16
+#       (the sampler below; --solver ancestral --temperature 0.5 did better on validation and test)
+# What changed from the first recipe (configs/tts/espeak_cpu_2500.yaml; results/README.md has both):
+#  * training items as long as the test utterances: up to 4 utterances of a speaker joined, crops of 704 frames
+#    (11.3 s; the training utterances average 2.8 s, the held-out test ones 6.8 s);
+#  * a masked span of 40-100 % of the frames, so a 3 s prompt of a 6.8 s utterance (42 % context) is in training;
+#  * logit-normal training times (SD3, F5-TTS) and warmup + cosine decay of the learning rate (OneCycleLR);
+#  * sampling: euler NFE 16 with F5-TTS's sway sampling of the time grid (s = -1), bf16 where native.
 # The mel front-end (data.init_args.frontend) is stored in the checkpoint and shared with the vocoder.
 seed_everything: 0
 trainer:
   default_root_dir: runs/tts/espeak_cpu
-  # 2,500 steps took 55 min on 2 cores here (0.9-1.0 it/s with the cache built). max_time is a safety stop only:
-  # Lightning stops there without writing a checkpoint, so the newest is the last every_n_train_steps one.
-  max_steps: 2500
-  max_time: "00:00:58:00"
+  # max_time is a safety stop only: Lightning stops there without writing a checkpoint, so the newest is the last
+  # every_n_train_steps one.
+  max_steps: 5000
+  max_time: "00:01:30:00"
   max_epochs: -1
   accelerator: auto
   devices: 1
+  precision: auto
   gradient_clip_val: 1.0
   log_every_n_steps: 25
   val_check_interval: 500
@@ -27,14 +35,15 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    # before EMAWeightAveraging, so that it scores the EMA weights (which that callback swaps out at validation end)
+    # before EMAWeightAveraging, so that it scores the EMA weights (which that callback swaps out at validation end);
+    # its val/wer history is the recipe's learning curve (tools/tts_results.sh curve)
     - class_path: tasks.tts.callbacks.WERCallback
       init_args:
-        every_n_steps: 1500
-        num_utterances: 8
+        every_n_steps: 1000
+        num_utterances: 24
         guidance: 2.0
-        steps: 8
-        solver: midpoint
+        steps: 16
+        solver: euler
     - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
       init_args:
         decay: 0.999
@@ -43,7 +52,7 @@ trainer:
       init_args:
         dirpath: ${....default_root_dir}/checkpoints
         save_last: true
-        every_n_train_steps: 250
+        every_n_train_steps: 500
         save_top_k: -1
 model:
   class_path: tasks.tts.module.TTSFlowModule
@@ -61,7 +70,8 @@ model:
         dropout: 0.0
     p_uncond: 0.2  # text and context dropped together, per sample
     p_text_only: 0.1
-    mask_fraction: [0.7, 1.0]
+    mask_fraction: [0.4, 1.0]
+    train_time: logit_normal:0:1
     duration_dim: 128
     duration_layers: 3
     duration_heads: 4
@@ -72,13 +82,19 @@ model:
         lr: 0.0005
         weight_decay: 0.01
     lr_scheduler:
-      class_path: torch.optim.lr_scheduler.LinearLR
+      class_path: torch.optim.lr_scheduler.OneCycleLR
       init_args:
-        start_factor: 0.01
-        total_iters: 300
+        max_lr: 0.0005
+        total_steps: ${.....trainer.max_steps}
+        pct_start: 0.05  # linear warmup over the first 5 % of the steps, then cosine decay
+        anneal_strategy: cos
+        cycle_momentum: false
+        div_factor: 25.0
+        final_div_factor: 100.0
     sample_guidance: 2.0
-    sample_steps: 16  # midpoint: NFE 32
-    sample_solver: midpoint
+    sample_steps: 16  # euler: NFE 16
+    sample_solver: euler
+    sample_time_grid: sway:-1  # F5-TTS's sway sampling: more steps near the noise end
 data:
   class_path: datamodules.mel.MelDataModule
   init_args:
@@ -91,7 +107,8 @@ data:
       n_mels: 100
       f_min: 0.0
       f_max: 8000.0
-    batch_size: 16
-    max_frames: 256
+    batch_size: 8
+    max_frames: 704
+    join: 4
     num_workers: 0
     seed: 0

@@ -3,7 +3,7 @@ each), and the sampling specs they describe.
 
 :func:`add_eval_arguments`: ``--ckpt --seed --device --precision --out --resume --no-progress``.
 :func:`add_sampler_arguments`: ``--guidance --solver --steps|--nfe --temperature --noise-std --sde-diffusion
---sde-norm --sde-last-step --ddim-eps --clip-x1``; lists are comma-separated and swept as a product.
+--time-grid --sde-norm --sde-last-step --ddim-eps --clip-x1``; lists are comma-separated and swept as a product.
 :func:`sampling_specs` turns them into :class:`~gf.evaluation.SampleSpec` s from a module's defaults, and
 :func:`default_out` says where outputs go when ``--out`` is not given: under the checkpoint's run
 (``RUN/eval/TASK``), never into the repository's ``results/``.
@@ -80,6 +80,10 @@ def add_sampler_arguments(parser: argparse.ArgumentParser, guidance_default: Seq
     parser.add_argument("--sde-diffusion", type=str_list, default=None,
                         help="comma-separated diffusion coefficients w(t) of the sde sampler: sigma (norm sigma_t, "
                              "SiT's), sbdm (DDPM's reverse SDE), constant (default sigma)")
+    parser.add_argument("--time-grid", type=str_list, default=None,
+                        help="comma-separated time grids of fixed-step solvers and path samplers: uniform (the "
+                             "paper's) or sway:S (F5-TTS's sway sampling, -1 <= S <= 1; gf.time_grids); default: "
+                             "the checkpoint's sample_time_grid")
     parser.add_argument("--sde-norm", type=float, default=None, help="scale of the sde's diffusion coefficient (1)")
     parser.add_argument("--sde-last-step", choices=SDE_LAST_STEP_CHOICES, default=None,
                         help="the sde's deterministic last step: mean (drift only, SiT's), euler (the ODE's) or "
@@ -115,7 +119,8 @@ def _steps_of(args, solver: str) -> list[tuple[int | None, str]]:
 
 #: option -> the spec field it sets; an option no chosen solver reads is an error (never silently dropped)
 READ_OPTIONS = (("--temperature", "temperature"), ("--sde-diffusion", "sde_diffusion"), ("--sde-norm", "sde_norm"),
-                ("--sde-last-step", "sde_last_step"), ("--clip-x1", "clip_x1"), ("--ddim-eps", "ddim_eps"))
+                ("--sde-last-step", "sde_last_step"), ("--clip-x1", "clip_x1"), ("--ddim-eps", "ddim_eps"),
+                ("--time-grid", "time_grid"))
 
 
 def check_sampler_options(args: argparse.Namespace, solvers: Sequence[str]) -> None:
@@ -131,7 +136,7 @@ def check_sampler_options(args: argparse.Namespace, solvers: Sequence[str]) -> N
 
     if getattr(args, "steps", None) and all(stages_of(s) is None for s in solvers):
         raise ValueError(f"--steps: --solver {','.join(solvers)} is adaptive and chooses its own steps (atol/rtol)")
-    for option in ("steps", "nfe", "temperature", "noise_std", "sde_diffusion", "solver"):
+    for option in ("steps", "nfe", "temperature", "noise_std", "sde_diffusion", "time_grid", "solver"):
         if getattr(args, option, None) == []:
             raise ValueError(f"--{option.replace('_', '-')} names no value")
     reads = {f for s in solvers for f in SOLVER_FIELDS[s]}
@@ -144,11 +149,19 @@ def check_sampler_options(args: argparse.Namespace, solvers: Sequence[str]) -> N
     for d in getattr(args, "sde_diffusion", None) or []:
         if d not in SDE_DIFFUSION_CHOICES:
             raise ValueError(f"--sde-diffusion {d!r}: choose from {', '.join(SDE_DIFFUSION_CHOICES)}")
+    from gf.time_grids import parse_time_grid
+
+    for g in getattr(args, "time_grid", None) or []:
+        try:
+            parse_time_grid(g)
+        except ValueError as e:
+            raise ValueError(f"--time-grid: {e}") from None
 
 
 def sampling_specs(args: argparse.Namespace, module, announce: bool = True, check: bool = True) -> list:
     """The specs the sampler options describe, from ``module.default_spec()`` (guidance left at the default: tasks
-    sweep ``--guidance`` themselves), in the order solver x steps x noise std x temperature x SDE diffusion.
+    sweep ``--guidance`` themselves), in the order solver x steps x noise std x temperature x SDE diffusion x time
+    grid.
 
     A rounded NFE budget is said once on stderr (``announce``). With ``check`` (the default; a caller that checked
     the options for several checkpoints at once passes ``False``), :func:`check_sampler_options` refuses an option
@@ -177,13 +190,14 @@ def sampling_specs(args: argparse.Namespace, module, announce: bool = True, chec
         fields = SOLVER_FIELDS[solver]
         temps = (args.temperature or [None]) if "temperature" in fields else [None]
         diffusions = (args.sde_diffusion or [None]) if "sde_diffusion" in fields else [None]
-        for (steps, note), nu, temp, diff in itertools.product(_steps_of(args, solver), args.noise_std or [None],
-                                                                temps, diffusions):
+        grids = (getattr(args, "time_grid", None) or [None]) if "time_grid" in fields else [None]
+        for (steps, note), nu, temp, diff, grid in itertools.product(_steps_of(args, solver), args.noise_std or [None],
+                                                                      temps, diffusions, grids):
             if note and announce and note not in said:
                 said.add(note)
                 print(f"gf evaluate: {note}", file=sys.stderr)
             change: dict[str, Any] = {"solver": solver, "steps": steps if steps is not None else module.sample_steps}
-            for name, value in (("noise_std", nu), ("temperature", temp), ("sde_diffusion", diff)):
+            for name, value in (("noise_std", nu), ("temperature", temp), ("sde_diffusion", diff), ("time_grid", grid)):
                 if value is not None:
                     change[name] = value
             specs.append(module.resolve_spec(base.replace(**change)))  # precision auto: for the module's device

@@ -5,7 +5,8 @@ is unguided; the paper's ``(1 - w) u(x) + w u(x | y)``), the evaluation's base `
 network's ``precision``, the starting-noise std ``noise_std`` (the paper's nu), and the options of the path
 samplers (:mod:`gf.stochastic`): ``temperature`` (injected-noise scale of ``ancestral``/``ddpm``/``sde``),
 ``clip_x1`` and ``ddim_eps`` (clipping of the predicted data and the DDIM convention), and the SDE's diffusion
-coefficient, its norm and its last step. Adaptive ODE methods read ``atol``/``rtol``.
+coefficient, its norm and its last step. Adaptive ODE methods read ``atol``/``rtol``; fixed-step solvers and the path
+samplers read ``time_grid`` (``uniform``, the paper's, or F5-TTS's ``sway:S``: :mod:`gf.time_grids`).
 
 It travels to :meth:`gf.module.GuidedFlowModule.sample` with each call (``module.sample(cond, spec=spec)``);
 nothing is set on a loaded module. A module's defaults -- its checkpoint's ``sample_*`` settings and, for a
@@ -29,6 +30,7 @@ from typing import Any
 from gf.precision import check_precision
 from gf.schedules import guidance_label, parse_guidance
 from gf.solvers import ADAPTIVE_METHODS, FIXED_STEP_SOLVERS, check_steps
+from gf.time_grids import time_grid_label
 from gf.stochastic import SDE_DIFFUSIONS, SDE_LAST_STEPS, SOLVERS, STOCHASTIC_METHODS, check_solver, stages_of
 
 __all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "DDIM_EPS", "SOLVER_FIELDS"]
@@ -38,14 +40,15 @@ DDIM_EPS = ("raw", "from_x1")
 
 #: the option fields each sampler reads, beyond the common ones (solver, steps, guidance, seed, precision, noise_std)
 SOLVER_FIELDS: dict[str, tuple[str, ...]] = {
-    **{m: () for m in FIXED_STEP_SOLVERS},
+    **{m: ("time_grid",) for m in FIXED_STEP_SOLVERS},
     **{m: ("atol", "rtol") for m in ADAPTIVE_METHODS},
-    "ancestral": ("temperature", "clip_x1"),
-    "ddpm": ("temperature", "clip_x1"),
-    "ddim": ("clip_x1", "ddim_eps"),
-    "sde": ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step"),
+    "ancestral": ("temperature", "clip_x1", "time_grid"),
+    "ddpm": ("temperature", "clip_x1", "time_grid"),
+    "ddim": ("clip_x1", "ddim_eps", "time_grid"),
+    "sde": ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "time_grid"),
 }
-_OPTIONS = ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "atol", "rtol")
+_OPTIONS = ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "atol", "rtol",
+            "time_grid")
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,7 @@ class SampleSpec:
     sde_last_step: str = "mean"
     atol: float = 1e-5
     rtol: float = 1e-5
+    time_grid: str = "uniform"
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -97,6 +101,7 @@ class SampleSpec:
             raise ValueError(f"ddim_eps must be 'raw' (diffusers) or 'from_x1' (ADM), got {self.ddim_eps!r}")
         if self.sde_diffusion not in SDE_DIFFUSIONS:
             raise ValueError(f"sde_diffusion must be one of {', '.join(SDE_DIFFUSIONS)}, got {self.sde_diffusion!r}")
+        set_(self, "time_grid", time_grid_label(self.time_grid))
         if self.sde_last_step not in SDE_LAST_STEPS:
             raise ValueError(f"sde_last_step must be one of {', '.join(SDE_LAST_STEPS)}, got {self.sde_last_step!r}")
 
@@ -123,19 +128,23 @@ class SampleSpec:
         return guidance_label(self.guidance)
 
     def fields(self) -> dict[str, Any]:
-        """The row fields of this spec: the common ones and the options the solver reads (the others ``None``)."""
+        """The row fields of this spec: the common ones and the options the solver reads (the others ``None``);
+        ``time_grid`` only when it is not the uniform grid."""
         read = SOLVER_FIELDS[self.solver]
         out = {"solver": self.solver, "steps": self.steps, "guidance": self.label, "seed": self.seed,
                "precision": self.precision, "noise_std": self.noise_std}
         out.update({name: (getattr(self, name) if name in read else None) for name in _OPTIONS})
+        if out["time_grid"] in (None, "uniform"):  # the paper's grid: absent, so rows and keys made before the
+            del out["time_grid"]                   # field existed still match (--resume reuses them)
         return out
 
     def describe(self) -> str:
         """A short label for progress bars: ``sde 10 steps w=2 T=0.5``."""
         parts = [self.solver] + ([f"{self.steps} steps"] if self.steps is not None else [])
         parts.append(f"w={self.label}")
-        for name, short in (("temperature", "T"), ("sde_diffusion", "w(t)"), ("clip_x1", "clip")):
-            value = self.fields()[name]
+        for name, short in (("temperature", "T"), ("sde_diffusion", "w(t)"), ("clip_x1", "clip"),
+                            ("time_grid", "grid")):
+            value = self.fields().get(name)
             if value is not None:
                 parts.append(f"{short}={value:g}" if isinstance(value, float) else f"{short}={value}")
         return " ".join(parts)

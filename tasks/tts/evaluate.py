@@ -227,7 +227,8 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
 
 
 def _setting_tag(spec, several: bool) -> str:
-    """A folder name for one setting's wavs: ``w2.2`` when only the guidance varies, else ``sde8_T0.5_w2.2``;
+    """A folder name for one setting's wavs: ``w2.2`` when only the guidance varies, else ``sde8_T0.5_w2.2``
+    (``euler16_sway-1_w2`` on a sway grid);
     no ':' (a schedule's spec ``interval:2:0.2:0.8`` becomes ``winterval_2_0.2_0.8``)."""
     label = spec.label
     w = label.replace(":", "_") if isinstance(label, str) else f"{label:g}"
@@ -238,6 +239,8 @@ def _setting_tag(spec, several: bool) -> str:
         parts.append(f"T{spec.temperature:g}")
     if spec.fields()["sde_diffusion"] is not None:
         parts.append(spec.sde_diffusion)
+    if spec.fields().get("time_grid") is not None:
+        parts.append(spec.time_grid.replace(":", ""))
     return "_".join(parts + [f"w{w}"])
 
 
@@ -387,7 +390,8 @@ class TTSTask(Task):
         table = ResultTable(out, resume=args.resume, ctx=ctx)
         settings = [base.replace(guidance=w) for base in specs for w in args.guidance]
         device = next(module.parameters()).device
-        keys = [table.key(prov, spec, **cell, **noise_fields([spec], args.batch_size, device)) for spec in settings]
+        keys = [table.key(prov, spec, **{**cell, **noise_fields([spec], args.batch_size, device)})  # cell has the
+                for spec in settings]                                                       # batch size already
         todo = []
         for spec, key in zip(settings, keys):
             reused = table.lookup(key)
@@ -466,7 +470,7 @@ class TTSTask(Task):
                 "device": str(next(module.parameters()).device),
             }
             table.add(row, key=key)
-            print(format_table([row], ["mode", "w", "solver", "nfe", "temperature", "wer", "floor", "rtf",
+            print(format_table([row], ["mode", "w", "solver", "nfe", "time_grid", "temperature", "wer", "floor", "rtf",
                                        "rtf_vocoder", "sim_prompt", "sim_other"]), flush=True)
         if not ctx.is_main:
             return table.rows
@@ -475,8 +479,8 @@ class TTSTask(Task):
         if mode == "continuation" and rows and rows[0].get("sim_prompt") is not None:
             _plot_similarity(out.parent / f"{out.name}_similarity.png", [r for r in rows if r.get("sim_prompt")
                                                                           is not None])
-        print(format_table(rows, ["mode", "w", "solver", "nfe", "temperature", "wer", "floor", "floor_raw", "n",
-                                  "rtf", "rtf_vocoder", "sim_prompt", "sim_other", "reused"]))
+        print(format_table(rows, ["mode", "w", "solver", "nfe", "time_grid", "temperature", "wer", "floor", "floor_raw",
+                                  "n", "rtf", "rtf_vocoder", "sim_prompt", "sim_other", "reused"]))
         return rows
 
     # ----------------------------------------------------------------------------------------------- gf sample
@@ -507,7 +511,7 @@ class TTSTask(Task):
         specs = sampling_specs(args, module)
         if len(specs) != 1 or (args.guidance and len(args.guidance) != 1):
             raise ValueError("gf sample --task tts makes one utterance with one setting: give one value each of "
-                             "--guidance, --solver, --nfe, --temperature (gf evaluate --task tts sweeps them)")
+                             "--guidance, --solver, --nfe, --temperature, --time-grid (gf evaluate --task tts sweeps them)")
         spec = specs[0] if not args.guidance else specs[0].replace(guidance=args.guidance[0])
         fe = module.frontend
         vocoder = load_vocoder(args.vocoder, fe)

@@ -60,6 +60,12 @@ class Vocoder(ABC):
     def __call__(self, log_mel: Tensor) -> Tensor:
         ...
 
+    def batch(self, log_mels: list[Tensor]) -> list[Tensor]:
+        """Waveforms of log-mels of different lengths ``[(T_b, M)]``: ``[(N_b,)]`` with ``N_b`` what ``self(mel)``
+        gives for each alone. This base class vocodes them one by one; a vocoder that runs a padded batch faster
+        overrides it (:class:`GriffinLimVocoder`)."""
+        return [self(m) for m in log_mels]
+
 
 class GriffinLimVocoder(Vocoder):
     """Pseudo-inverse mel filterbank + ``torchaudio.transforms.GriffinLim`` (see the module docstring).
@@ -89,19 +95,40 @@ class GriffinLimVocoder(Vocoder):
         mel = log_mel.exp()
         return torch.relu(mel @ self._pinv.to(mel.device)).transpose(1, 2)
 
+    def _griffin_lim_seeded(self, spec: Tensor) -> Tensor:
+        """Griffin-Lim of ``(B, F, T)`` magnitudes, its random initial phase drawn from ``seed`` (the global RNG left
+        as it was), or from the global generator when ``seed`` is ``None``."""
+        gl = self._griffin_lim.to(spec.device)
+        if self.seed is None:
+            return gl(spec)
+        devices = [spec.device] if spec.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(self.seed)
+            return gl(spec)
+
     @torch.no_grad()
     def __call__(self, log_mel: Tensor) -> Tensor:
         x, unbatched = _as_batch(log_mel, self.frontend.n_mels, "GriffinLimVocoder")
-        spec = self.linear_spectrogram(x)
-        gl = self._griffin_lim.to(spec.device)
-        if self.seed is None:
-            wav = gl(spec)
-        else:
-            devices = [spec.device] if spec.device.type == "cuda" else []
-            with torch.random.fork_rng(devices=devices):
-                torch.manual_seed(self.seed)
-                wav = gl(spec)
+        wav = self._griffin_lim_seeded(self.linear_spectrogram(x))
         return wav[0] if unbatched else wav
+
+    @torch.no_grad()
+    def batch(self, log_mels: list[Tensor]) -> list[Tensor]:
+        """One padded Griffin-Lim run for all of ``log_mels`` (``[(T_b, M)]`` -> ``[(N_b,)]``, ``N_b = (T_b - 1) x
+        hop``, as alone): the estimated linear spectrograms are zero-padded to the longest, so the padding is
+        silence, and each waveform is cut to its own length. A wave differs from its solo run only through
+        Griffin-Lim's random initial phase (one draw for the padded batch) and the zero frames next to its end."""
+        if not log_mels:
+            return []
+        specs = [self.linear_spectrogram(_as_batch(m, self.frontend.n_mels, "GriffinLimVocoder")[0])[0]
+                 for m in log_mels]
+        T = max(s.shape[-1] for s in specs)
+        padded = torch.zeros(len(specs), specs[0].shape[0], T, dtype=specs[0].dtype, device=specs[0].device)
+        for b, sp in enumerate(specs):
+            padded[b, :, :sp.shape[-1]] = sp
+        wav = self._griffin_lim_seeded(padded)
+        hop = self.frontend.hop_length
+        return [wav[b, :(sp.shape[-1] - 1) * hop].clone() for b, sp in enumerate(specs)]
 
     def __repr__(self) -> str:
         return f"GriffinLimVocoder(n_iter={self.n_iter}, momentum={self.momentum}, seed={self.seed})"
