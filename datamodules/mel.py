@@ -456,6 +456,14 @@ def _crop(item: dict[str, Any], max_frames: int, mode: str | None,
     return crop_item(item, start, max_frames)
 
 
+def _check_join(join: Any) -> int:
+    """``join`` as an int >= 1, else a ``ValueError`` naming the option."""
+    if isinstance(join, bool) or not isinstance(join, (int, float)) or int(join) != join or join < 1:
+        raise ValueError(f"join must be an integer >= 1 (training utterances of one speaker joined into one item "
+                         f"before cropping), got {join!r}")
+    return int(join)
+
+
 def join_items(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Items one after the other, as one utterance: frames, phones and durations concatenated (so the durations
     still sum to the frames), texts joined by a space, ids by ``+``; the speaker is the first item's."""
@@ -488,10 +496,8 @@ class MelDataset(SeededAugmentation, Dataset):
                  crop: str | None = None, join: int = 1) -> None:
         if crop not in (None, "random", "first"):
             raise ValueError(f"crop must be 'random', 'first' or None, got {crop!r}")
-        if isinstance(join, bool) or int(join) != join or join < 1:
-            raise ValueError(f"join must be an integer >= 1 (utterances joined into one training item), got {join!r}")
         self.features, self.utterances, self.max_frames, self.crop = features, utterances, max_frames, crop
-        self.join = int(join)
+        self.join = _check_join(join)
         self._by_speaker: dict[str, list[int]] = {}
         for k, u in enumerate(utterances):
             self._by_speaker.setdefault(u.speaker, []).append(k)
@@ -635,13 +641,10 @@ class MelDataModule(LightningDataModule):
                                           or epoch_samples < 1):
             raise ValueError(f"epoch_samples must be a positive integer or null, got {epoch_samples!r}")
         self.epoch_samples = None if epoch_samples is None else int(epoch_samples)
-        if isinstance(join, bool) or int(join) != join or join < 1:
-            raise ValueError(f"join must be an integer >= 1 (training utterances of one speaker joined into one item "
-                             f"before cropping), got {join!r}")
-        if join > 1 and shards is not None:
+        self.join = _check_join(join)
+        if self.join > 1 and shards is not None:
             raise ValueError("the option join needs a manifest (it draws further utterances of a speaker); with "
                              "shards give join: 1")
-        self.join = int(join)
         self._splits: dict[str, list[Utterance]] | None = None
         self._meta: dict[str, Any] | None = None
         self._restored: dict[str, Any] | None = None

@@ -597,7 +597,7 @@ class GuidedFlowModule(LightningModule):
         """How this module samples when a call says nothing else: its ``sample_*`` arguments (the checkpoint's)."""
         return SampleSpec(solver=self.sample_solver, steps=self.sample_steps, guidance=self.sample_guidance,
                           precision=resolve_sample_precision(self.sample_precision, self._param_device()),
-                          time_grid=getattr(self, "sample_time_grid", "uniform"))
+                          time_grid=self.sample_time_grid)
 
     def resolve_spec(self, spec: SampleSpec | None = None, **changes: Any) -> SampleSpec:
         """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``; a precision ``auto``
