@@ -33,7 +33,8 @@ first ones of the train shards), ``std`` floored at ``STD_FLOOR``.
 **Batches** (:func:`collate_mel`): ``x`` (B, T, M) normalized log-mel, zero at padding; ``frame_mask`` (B, T);
 ``phones`` (B, T) frame-aligned ids (PAD at padding); ``phone_ids`` / ``durations`` / ``phone_mask`` (B, P);
 ``lengths`` (B,); ``id`` / ``text`` / ``speaker`` lists. Training crops a random window of ``max_frames``
-frames, validation its first ``max_frames``; a crop keeps the phones that overlap it (and zero-length phones
+frames (``min_frames``: of a length drawn from ``[min_frames, max_frames]``), validation its first
+``max_frames``; a crop keeps the phones that overlap it (and zero-length phones
 on or inside its edges), durations clipped to it, so ``durations.sum(1) == lengths`` always. ``text`` stays
 the whole utterance's.
 
@@ -448,12 +449,30 @@ class MelFeatures:
 
 
 def _crop(item: dict[str, Any], max_frames: int, mode: str | None,
-          generator: torch.Generator | None = None) -> dict[str, Any]:
+          generator: torch.Generator | None = None, min_frames: int | None = None) -> dict[str, Any]:
+    """The item's window: ``"first"`` its first ``max_frames``; ``"random"`` a uniformly placed window of
+    ``max_frames``, or, with ``min_frames``, of a length drawn uniformly from ``[min_frames, max_frames]`` first
+    (an item no longer than the drawn length is kept whole); None the whole item."""
     T = item["x"].shape[0]
-    if mode is None or T <= max_frames:
+    length = max_frames
+    if mode == "random" and min_frames is not None and min_frames < max_frames:
+        length = int(torch.randint(min_frames, max_frames + 1, (), generator=generator))
+    if mode is None or T <= length:
         return item
-    start = int(torch.randint(0, T - max_frames + 1, (), generator=generator)) if mode == "random" else 0
-    return crop_item(item, start, max_frames)
+    start = int(torch.randint(0, T - length + 1, (), generator=generator)) if mode == "random" else 0
+    return crop_item(item, start, length)
+
+
+def _check_min_frames(min_frames: Any, max_frames: int) -> int | None:
+    """``min_frames`` as None or an int in ``[1, max_frames]``, else a ``ValueError`` naming the option."""
+    if min_frames is None:
+        return None
+    if (isinstance(min_frames, bool) or not isinstance(min_frames, (int, float)) or int(min_frames) != min_frames
+            or not 1 <= min_frames <= max_frames):
+        raise ValueError(f"min_frames must be null or an integer in [1, max_frames={max_frames}] (the shortest "
+                         f"random training crop; each crop's length is drawn from [min_frames, max_frames]), got "
+                         f"{min_frames!r}")
+    return int(min_frames)
 
 
 def _check_join(join: Any) -> int:
@@ -479,25 +498,27 @@ def join_items(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 class MelDataset(SeededAugmentation, Dataset):
-    """Items of ``utterances`` (``crop``: ``"random"`` / ``"first"`` window of ``max_frames``, or None).
+    """Items of ``utterances`` (``crop``: ``"random"`` / ``"first"`` window of ``max_frames``, or None;
+    ``min_frames``: a random window's length is drawn from ``[min_frames, max_frames]`` per item).
 
     ``join > 1`` (training): item ``i`` is utterance ``i`` followed by further utterances of the same speaker,
     drawn at random without replacement, until it has at least ``max_frames`` frames or ``join`` utterances
     (:func:`join_items`), then cropped: training sequences as long as the multi-sentence utterances a model is
     asked to speak, and a masked span that may continue across a sentence boundary, as a continuation prompt does.
     Nearly every joined item is then exactly ``max_frames`` long, so utterances much shorter than that are rarer
-    in training than without joining.
+    in training than without joining, unless ``min_frames`` spreads the crop lengths out.
 
     A random crop (and join) of item ``i`` is a function of the seed, the epoch and ``i``
     (:class:`datamodules.loaders.SeededAugmentation`), so a resumed run crops the same windows.
     """
 
     def __init__(self, features: MelFeatures, utterances: list[Utterance], max_frames: int,
-                 crop: str | None = None, join: int = 1) -> None:
+                 crop: str | None = None, join: int = 1, min_frames: int | None = None) -> None:
         if crop not in (None, "random", "first"):
             raise ValueError(f"crop must be 'random', 'first' or None, got {crop!r}")
         self.features, self.utterances, self.max_frames, self.crop = features, utterances, max_frames, crop
         self.join = _check_join(join)
+        self.min_frames = _check_min_frames(min_frames, max_frames)
         self._by_speaker: dict[str, list[int]] = {}
         for k, u in enumerate(utterances):
             self._by_speaker.setdefault(u.speaker, []).append(k)
@@ -518,7 +539,7 @@ class MelDataset(SeededAugmentation, Dataset):
                 parts.append(self.features.item(self.utterances[others[k]]))
                 frames += parts[-1]["x"].shape[0]
             item = join_items(parts)
-        return _crop(item, self.max_frames, self.crop, g)
+        return _crop(item, self.max_frames, self.crop, g, self.min_frames)
 
 
 # ==================================================================== shards
@@ -545,9 +566,9 @@ class _ShardItems:
     """Picklable pipeline stage: decoded samples -> cropped items, heldout speakers dropped."""
 
     def __init__(self, features: MelFeatures, textgrid_dir: str | None, skip_speakers: set[str],
-                 max_frames: int, crop: str | None) -> None:
+                 max_frames: int, crop: str | None, min_frames: int | None = None) -> None:
         self.features, self.textgrid_dir, self.skip = features, textgrid_dir, skip_speakers
-        self.max_frames, self.crop = max_frames, crop
+        self.max_frames, self.crop, self.min_frames = max_frames, crop, min_frames
 
     def __call__(self, src: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         for sample in src:
@@ -555,7 +576,7 @@ class _ShardItems:
             if utt.speaker in self.skip:
                 continue
             # a stream is not cached: every epoch reads the shards again
-            yield _crop(self.features.item(utt, wav, cache=False), self.max_frames, self.crop)
+            yield _crop(self.features.item(utt, wav, cache=False), self.max_frames, self.crop, None, self.min_frames)
 
 
 def count_shard_samples(shards: str, skip_speakers: Iterable[str] = ()) -> int | None:
@@ -593,7 +614,9 @@ class MelDataModule(LightningDataModule):
     ``epoch_samples`` the training samples per epoch over all ranks with shards (default: counted, heldout speakers
     not counted), so that every rank steps ``epoch_samples // (world_size x batch_size)`` batches. ``join`` (> 1, a
     manifest only) joins training utterances of one speaker into items of up to ``max_frames`` frames
-    (:class:`MelDataset`); validation and test utterances are never joined.
+    (:class:`MelDataset`); validation and test utterances are never joined. ``min_frames`` (default: None, every
+    random training crop is ``max_frames`` long) draws each training crop's length uniformly from
+    ``[min_frames, max_frames]``, so training also sees sequences as short as the shorter test utterances.
     """
 
     def __init__(
@@ -614,6 +637,7 @@ class MelDataModule(LightningDataModule):
         shuffle_buffer: int = 1000,
         epoch_samples: int | None = None,
         join: int = 1,
+        min_frames: int | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -642,6 +666,7 @@ class MelDataModule(LightningDataModule):
             raise ValueError(f"epoch_samples must be a positive integer or null, got {epoch_samples!r}")
         self.epoch_samples = None if epoch_samples is None else int(epoch_samples)
         self.join = _check_join(join)
+        self.min_frames = _check_min_frames(min_frames, self.max_frames)
         if self.join > 1 and shards is not None:
             raise ValueError("the option join needs a manifest (it draws further utterances of a speaker); with "
                              "shards give join: 1")
@@ -855,7 +880,8 @@ class MelDataModule(LightningDataModule):
         """Rank- and worker-split shards (:func:`datamodules.shards.shard_loader`): training has a fixed epoch of
         ``epoch_samples`` samples over all ranks (default: the train shards' samples without heldout speakers)."""
         skip = set(self.heldout_speakers) if train else set()
-        stage = _ShardItems(self.features, self.textgrid_dir, skip, self.max_frames, "random" if train else "first")
+        stage = _ShardItems(self.features, self.textgrid_dir, skip, self.max_frames, "random" if train else "first",
+                            self.min_frames if train else None)
         return shard_loader(urls, stage, train=train, batch_size=self.batch_size, num_workers=self.num_workers,
                             seed=self.seed, shuffle_buffer=self.shuffle_buffer,
                             epoch_samples=self.epoch_samples if train else None,
@@ -875,7 +901,8 @@ class MelDataModule(LightningDataModule):
             raise ValueError(f"{self.manifest}: {len(train)} training utterances, fewer than batch_size="
                              f"{self.batch_size} (drop_last=True would give no batch); lower the option batch_size")
         # shuffled by seed and resumable mid-epoch (datamodules.loaders.train_loader)
-        return train_loader(MelDataset(self.features, train, self.max_frames, crop="random", join=self.join),
+        return train_loader(MelDataset(self.features, train, self.max_frames, crop="random", join=self.join,
+                                       min_frames=self.min_frames),
                             batch_size=self.batch_size, seed=self.seed, num_workers=self.num_workers,
                             collate_fn=collate_mel)
 

@@ -23,6 +23,7 @@ from datamodules.mel import (
     align_to_frames,
     collate_mel,
     crop_item,
+    _crop,
     join_items,
     read_manifest,
 )
@@ -527,6 +528,42 @@ def test_datamodule_join_joins_one_speakers_utterances_then_crops(corpus):
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="join must be an integer >= 1"):
             MelDataModule(manifest=corpus, frontend=SMALL, join=bad)
+
+
+def test_crop_lengths_are_drawn_from_min_frames_to_max_frames():
+    item = _item([30] * 10, uid="long")  # 300 frames
+    g = torch.Generator().manual_seed(0)
+    lengths = [_crop(item, 200, "random", g, min_frames=50)["x"].shape[0] for _ in range(400)]
+    assert min(lengths) >= 50 and max(lengths) <= 200
+    assert min(lengths) < 80 and max(lengths) > 170 and len(set(lengths)) > 50  # spread over the range
+    for n in (50, 120, 200):
+        c = _crop(item, 200, "random", torch.Generator().manual_seed(n), min_frames=50)
+        assert int(c["durations"].sum()) == c["x"].shape[0]
+    # without min_frames (or min_frames = max_frames) every crop is max_frames; a short item is kept whole
+    assert {_crop(item, 200, "random", g)["x"].shape[0] for _ in range(20)} == {200}
+    assert {_crop(item, 200, "random", g, min_frames=200)["x"].shape[0] for _ in range(20)} == {200}
+    short = _item([10, 10], uid="short")
+    assert _crop(short, 200, "random", g, min_frames=50) is short
+    # "first" (validation) ignores min_frames
+    assert _crop(item, 200, "first", g, min_frames=50)["x"].shape[0] == 200
+
+
+def test_datamodule_min_frames_spreads_training_crops_only(corpus):
+    whole = make_dm(corpus, max_frames=10_000, join=3)
+    joined = whole.train_dataloader().dataset
+    longest = max(joined[i]["x"].shape[0] for i in range(len(joined)))
+    dm = make_dm(corpus, max_frames=longest, join=3, min_frames=8)
+    ds = dm.train_dataloader().dataset
+    assert ds.min_frames == 8
+    got = [ds[i]["x"].shape[0] for i in range(len(ds))]
+    assert all(8 <= n <= longest for n in got) and len(set(got)) > 1
+    assert got == [ds[i]["x"].shape[0] for i in range(len(ds))]  # a function of the seed, the epoch and the index
+    (vb,) = list(dm.val_dataloader())
+    (vw,) = list(make_dm(corpus, max_frames=longest, join=3).val_dataloader())
+    assert vb["lengths"].tolist() == vw["lengths"].tolist()  # validation keeps its first max_frames
+    for bad in (0, 1.5, True, longest + 1):
+        with pytest.raises(ValueError, match="min_frames must be null or an integer"):
+            MelDataModule(manifest=corpus, frontend=SMALL, max_frames=longest, min_frames=bad)
 
 
 def test_datamodule_normalization_stats(corpus):

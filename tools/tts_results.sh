@@ -10,6 +10,11 @@
 #                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
 #                                       # on validation, and with the sampler chosen there -> results/tts/espeak_cpu_*
+#   bash tools/tts_results.sh ablate    # the training levers one at a time at 2,500 steps (each run a whole warmup +
+#                                       # cosine schedule), LEVERS (default "reference min_frames") one after the
+#                                       # other (SIDE=1: side by side, one thread each) -> runs/tts/ablate_<lever>
+#   bash tools/tts_results.sh ablate_wer  # each ablation run, w = 2, NFE 16 on the sway grid: validation (40
+#                                       # utterances, euler) and test (euler, ancestral T = 0.5) -> results/tts/ablation/
 #   bash tools/tts_results.sh bench     # RTF of the old and the new synthesis path, side by side -> bench/results/
 #   bash tools/tts_results.sh before    # the first recipe (configs/tts/espeak_cpu_2500.yaml), whose committed
 #                                       # numbers are results/tts/{continuation,text-only}.*: retrain and re-score it
@@ -81,6 +86,50 @@ case "${1:-wer}" in
         --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress --resume --out "results/tts/espeak_cpu_$mode"
     done
     ;;
+  ablate)
+    # one lever each against the reference (the recipe itself), all at STEPS (default 2,500) steps
+    mkdir -p runs/tts
+    lever_args() {
+      case "$1" in
+        reference) ARGS=() ;;                                                     # configs/tts/espeak_cpu.yaml
+        min_frames) ARGS=(--data.init_args.min_frames 128) ;;                     # crops of 128-704 frames, not all 704
+        no_join) ARGS=(--data.init_args.join 1 --data.init_args.max_frames 256) ;;  # the first recipe's crops
+        mask_70) ARGS=(--model.init_args.mask_fraction "[0.7, 1.0]") ;;            # the first recipe's masks
+        uniform_time) ARGS=(--model.init_args.train_time uniform) ;;              # t ~ U(0, 1) in training
+        constant_lr) ARGS=(--model.init_args.lr_scheduler null) ;;                # no warmup, no decay
+        *) echo "tts_results.sh ablate: unknown lever '$1' (reference, min_frames, no_join, mask_70, uniform_time," \
+             "constant_lr)" >&2; return 2 ;;
+      esac
+    }
+    for lever in ${LEVERS:-reference min_frames}; do lever_args "$lever"; done  # every name known before any run starts
+    for lever in ${LEVERS:-reference min_frames}; do
+      lever_args "$lever"
+      # one after the other on both threads, or with SIDE=1 side by side on one thread each, so that both see the
+      # same machine (here: 0.33-0.39 steps/s each side by side, 0.59 alone on a slow day, 1.0-1.1 on a good one)
+      if [ -n "${SIDE:-}" ]; then
+        GF_NUM_THREADS=1 $GF fit -c configs/tts/espeak_cpu.yaml --trainer.max_steps "${STEPS:-2500}" \
+          --trainer.default_root_dir "runs/tts/ablate_$lever" "${ARGS[@]}" > "runs/tts/ablate_$lever.log" 2>&1 &
+      else
+        $GF fit -c configs/tts/espeak_cpu.yaml --trainer.max_steps "${STEPS:-2500}" \
+          --trainer.default_root_dir "runs/tts/ablate_$lever" "${ARGS[@]}" > "runs/tts/ablate_$lever.log" 2>&1
+      fi
+    done
+    wait
+    ;;
+  ablate_wer)
+    mkdir -p results/tts/ablation
+    for lever in ${LEVERS:-reference min_frames}; do
+      for mode in ${MODES:-text-only continuation}; do
+        P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
+        $GF evaluate --task tts --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode $mode $P \
+          --guidance 2 --solver euler --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/ablation/val_${lever}_$mode"
+        P=$([ "$mode" = continuation ] && echo "--prompt-seconds 3" || echo "")
+        $GF evaluate --task tts --ckpt "runs/tts/ablate_$lever" $NARG --mode $mode $P --guidance 2 \
+          --solver euler,ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
+          --out "results/tts/ablation/test_${lever}_$mode"
+      done
+    done
+    ;;
   bench)
     $PY bench/tts_rtf.py --ckpt "$RUN"
     ;;
@@ -101,6 +150,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|wer|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|wer|ablate|ablate_wer|bench|before|short|sample" >&2; exit 2
     ;;
 esac
