@@ -19,6 +19,7 @@ from typing import Any, Sequence
 
 from gf.parsing import clip_value, float_list, guidance_list, positive_int_list, solver_list, str_list
 from gf.precision import SAMPLE_PRECISIONS
+from gf.time_grids import parse_time_grid
 
 __all__ = ["add_eval_arguments", "add_sampler_arguments", "sampling_specs", "check_sampler_options", "default_out",
            "run_dir"]
@@ -149,8 +150,6 @@ def check_sampler_options(args: argparse.Namespace, solvers: Sequence[str]) -> N
     for d in getattr(args, "sde_diffusion", None) or []:
         if d not in SDE_DIFFUSION_CHOICES:
             raise ValueError(f"--sde-diffusion {d!r}: choose from {', '.join(SDE_DIFFUSION_CHOICES)}")
-    from gf.time_grids import parse_time_grid
-
     for g in getattr(args, "time_grid", None) or []:
         try:
             parse_time_grid(g)

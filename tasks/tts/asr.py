@@ -20,7 +20,6 @@ clean real speech is a few percent, so a WER is only meaningful next to the judg
 from __future__ import annotations
 
 import contextlib
-
 import re
 import unicodedata
 from pathlib import Path
