@@ -1,7 +1,6 @@
 """tools/make_d4rl_dataset.py with tiny settings: D4RL layout, episode structure, policy cache reuse, determinism."""
 
 import contextlib
-import importlib.util
 import io
 import json
 import math
@@ -12,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.tool_modules import load_tool
+
 pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
 h5py = pytest.importorskip("h5py")
@@ -19,9 +20,7 @@ torch = pytest.importorskip("torch")
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "make_d4rl_dataset.py"
-_spec = importlib.util.spec_from_file_location("make_d4rl_dataset", TOOL)
-mk = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(mk)
+mk = load_tool("make_d4rl_dataset")
 
 TINY = ["--env", "Hopper-v5", "--seed", "0", "--ppo-steps", "4096", "--eval-episodes", "2", "--no-progress"]
 N = 1500

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import io
 import json
 import os
@@ -18,15 +17,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.tool_modules import load_tool
+
 pytest.importorskip("espeakng_loader")
 sf = pytest.importorskip("soundfile")
 torch = pytest.importorskip("torch")
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "make_tts_corpus.py"
-_spec = importlib.util.spec_from_file_location("make_tts_corpus", TOOL)
-mk = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(mk)
+mk = load_tool("make_tts_corpus")
 
 SENTENCES = ROOT / "tasks" / "tts" / "sentences.txt"
 TINY = ["--texts", str(SENTENCES), "--utterances", "12", "--val-utterances", "3", "--test-utterances", "4",

@@ -1,15 +1,12 @@
 """tools/plot_curves.py: the training step of a row, and a curves plot from a small table."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "plot_curves.py"
-_spec = importlib.util.spec_from_file_location("plot_curves", TOOL)
-pc = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(pc)
+from tests.tool_modules import load_tool
+
+pc = load_tool("plot_curves")
 
 
 @pytest.mark.parametrize("row, step", [
@@ -48,10 +45,7 @@ def test_ddim_conventions_are_separate_curves():
     assert curves[("DDPM", "ddim, from_x1", 20, 2.0)] == [(1000, 30.0), (2000, 17.0)]
 
 
-RL_TOOL = Path(__file__).resolve().parents[1] / "tools" / "plot_rl_steps.py"
-_rl_spec = importlib.util.spec_from_file_location("plot_rl_steps", RL_TOOL)
-prs = importlib.util.module_from_spec(_rl_spec)
-_rl_spec.loader.exec_module(prs)
+prs = load_tool("plot_rl_steps")
 
 
 @pytest.mark.parametrize("row, name", [

@@ -1,22 +1,18 @@
 """tools/tts_curve.py: the TTS learning curve from a run's TensorBoard events (and gf evaluate tables)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from tests.tool_modules import load_tool
+
 pytest.importorskip("tensorboard")
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "tts_curve.py"
-
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("tts_curve", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("tts_curve")
 
 
 def _events(folder: Path, scalars: dict) -> None:

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import importlib.util
 import io
 import json
 import math
 from pathlib import Path
 
 import pytest
+
+from tests.tool_modules import load_tool
 
 pytest.importorskip("espeakng_loader")
 pytest.importorskip("faster_whisper")
@@ -27,7 +28,6 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "tts" / "espeak_cpu.yaml"
-TOOL = ROOT / "tools" / "make_tts_corpus.py"
 SR = 16000
 GUIDANCE = [1.0, 2.0, "interval:2:0.2:0.8"]  # a schedule (gf.schedules) too: its rows keep the spec
 
@@ -40,10 +40,7 @@ N_EVAL = 3
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("make_tts_corpus", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("make_tts_corpus")
 
 
 @pytest.fixture(scope="module")
@@ -189,16 +186,20 @@ def test_evaluate_audio_and_plots(evaluated, mode):
         assert (p.parent / f"{p.name}_similarity.png").stat().st_size > 0
 
 
-def test_evaluate_resume_reuses_every_row(evaluated, run):
-    """``--resume`` with the same weights and settings computes nothing: no audio is written again."""
+def test_evaluate_resume_reuses_every_row(evaluated, run, capsys):
+    """``--resume`` with the same weights and settings computes nothing: no audio is written again, and the reused
+    rows are still printed."""
     p = _prefix(evaluated, "text-only")
     before = _rows(evaluated, "text-only")
     gone = p.parent / f"{p.name}_audio" / "w1" / "0000.wav"
     gone.unlink()
+    capsys.readouterr()
     main(["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", "text-only",
           "--guidance", ",".join(str(w) for w in GUIDANCE), "--nfe", "4", "--solver", "midpoint",
           "--num-utterances", str(N_EVAL), "--out", str(p), "--resume"])
     assert _rows(evaluated, "text-only") == before and not gone.exists()
+    printed = [line.split() for line in capsys.readouterr().out.splitlines() if line.split()[:1] == ["text-only"]]
+    assert len(printed) == len(GUIDANCE) and all(line[-1] == "True" for line in printed)  # the reused column
 
 
 def test_evaluate_texts_file(run, tmp_path):

@@ -10,11 +10,14 @@
 #                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
 #                                       # on validation, and with the sampler chosen there -> results/tts/espeak_cpu_*
-#   bash tools/tts_results.sh ablate    # the training levers one at a time at 2,500 steps (each run a whole warmup +
-#                                       # cosine schedule), LEVERS (default "reference min_frames") one after the
-#                                       # other (SIDE=1: side by side, one thread each) -> runs/tts/ablate_<lever>
+#   bash tools/tts_results.sh ablate    # the training levers one at a time at STEPS (default 2,500) steps (each run a
+#                                       # whole warmup + cosine schedule), LEVERS (default: the measured ones) one
+#                                       # after the other (SIDE=1: side by side, one thread each) -> runs/tts/ablate_<lever>
 #   bash tools/tts_results.sh ablate_wer  # each ablation run, w = 2, NFE 16 on the sway grid: validation (40
-#                                       # utterances, euler) and test (euler, ancestral T = 0.5) -> results/tts/ablation/
+#                                       # utterances, euler) and test (text-only: euler and ancestral T = 0.5;
+#                                       # continuation: CONT_SOLVERS, default euler,ancestral) -> results/tts/ablation/
+#   bash tools/tts_results.sh ablate_table  # each run's learning curve and the lever table (tools/tts_ablation_table.py)
+#                                       # -> results/tts/ablation/{curve_<lever>,table}.*
 #   bash tools/tts_results.sh bench     # RTF of the old and the new synthesis path, side by side -> bench/results/
 #   bash tools/tts_results.sh before    # the first recipe (configs/tts/espeak_cpu_2500.yaml), whose committed
 #                                       # numbers are results/tts/{continuation,text-only}.*: retrain and re-score it
@@ -31,6 +34,7 @@ RUN=${RUN:-runs/tts/espeak_cpu}
 W=${W:-2}
 NARG=$([ -n "${N:-}" ] && echo "--num-utterances $N" || echo "")
 VAL="--split val --no-progress $NARG"
+ALL_LEVERS="reference min_frames no_join mask_70"  # the levers results/README.md reports
 case "${1:-wer}" in
   data)
     $PY tools/make_tts_corpus.py --out data/tts/espeak --seed 0
@@ -97,12 +101,16 @@ case "${1:-wer}" in
         mask_70) ARGS=(--model.init_args.mask_fraction "[0.7, 1.0]") ;;            # the first recipe's masks
         uniform_time) ARGS=(--model.init_args.train_time uniform) ;;              # t ~ U(0, 1) in training
         constant_lr) ARGS=(--model.init_args.lr_scheduler null) ;;                # no warmup, no decay
+        # width against depth at about the recipe's cost per step (layers x d_model^2: 6 x 192^2 = 221k; wide 230k,
+        # deep 205k); the wall time of each run is in its log, to be compared side by side
+        wide) ARGS=(--model.init_args.net.init_args.d_model 240 --model.init_args.net.init_args.num_layers 4) ;;
+        deep) ARGS=(--model.init_args.net.init_args.d_model 160 --model.init_args.net.init_args.num_layers 8) ;;
         *) echo "tts_results.sh ablate: unknown lever '$1' (reference, min_frames, no_join, mask_70, uniform_time," \
-             "constant_lr)" >&2; return 2 ;;
+             "constant_lr, wide, deep)" >&2; return 2 ;;
       esac
     }
-    for lever in ${LEVERS:-reference min_frames}; do lever_args "$lever"; done  # every name known before any run starts
-    for lever in ${LEVERS:-reference min_frames}; do
+    for lever in ${LEVERS:-$ALL_LEVERS}; do lever_args "$lever"; done  # every name known before any run starts
+    for lever in ${LEVERS:-$ALL_LEVERS}; do
       lever_args "$lever"
       # one after the other on both threads, or with SIDE=1 side by side on one thread each, so that both see the
       # same machine (here: 0.33-0.39 steps/s each side by side, 0.59 alone on a slow day, 1.0-1.1 on a good one)
@@ -118,17 +126,27 @@ case "${1:-wer}" in
     ;;
   ablate_wer)
     mkdir -p results/tts/ablation
-    for lever in ${LEVERS:-reference min_frames}; do
+    for lever in ${LEVERS:-$ALL_LEVERS}; do
       for mode in ${MODES:-text-only continuation}; do
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
         $GF evaluate --task tts --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode $mode $P \
           --guidance 2 --solver euler --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/ablation/val_${lever}_$mode"
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 3" || echo "")
+        S=$([ "$mode" = continuation ] && echo "${CONT_SOLVERS:-euler,ancestral}" || echo euler,ancestral)
+        T=$([[ "$S" == *ancestral* ]] && echo "--temperature 0.5" || echo "")  # only a stochastic solver reads it
         $GF evaluate --task tts --ckpt "runs/tts/ablate_$lever" $NARG --mode $mode $P --guidance 2 \
-          --solver euler,ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
+          --solver "$S" $T --nfe 16 --time-grid sway:-1 --no-progress \
           --out "results/tts/ablation/test_${lever}_$mode"
       done
     done
+    ;;
+  ablate_table)
+    for lever in ${LEVERS:-$ALL_LEVERS}; do
+      if [ -d "runs/tts/ablate_$lever/logs" ]; then
+        $PY tools/tts_curve.py --run "runs/tts/ablate_$lever" --out "results/tts/ablation/curve_$lever"
+      fi
+    done
+    $PY tools/tts_ablation_table.py --levers ${LEVERS:-$ALL_LEVERS} --out results/tts/ablation/table
     ;;
   bench)
     $PY bench/tts_rtf.py --ckpt "$RUN"
@@ -150,6 +168,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|wer|ablate|ablate_wer|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|wer|ablate|ablate_wer|ablate_table|bench|before|short|sample" >&2; exit 2
     ;;
 esac

@@ -50,6 +50,9 @@ from gf.tasks import Task
 __all__ = ["TTSTask", "EvalItem", "build_items", "prompt_cut"]
 
 MODES = ("continuation", "text-only")
+#: the columns a finished evaluation prints (one row per mode x setting)
+_SUMMARY_COLUMNS = ["mode", "w", "solver", "nfe", "time_grid", "temperature", "wer", "floor", "floor_raw", "n", "rtf",
+                    "rtf_vocoder", "sim_prompt", "sim_other", "reused"]
 
 
 @dataclass
@@ -399,7 +402,8 @@ class TTSTask(Task):
                 table.add_reused([reused])
             else:
                 todo.append((spec, key))
-        if not todo:
+        if not todo:  # every cell was computed before (--resume): show them, as a run that computes them does
+            print(format_table(table.rows, _SUMMARY_COLUMNS))
             return table.rows
         floor = {}
         if all(it.gt_audio for it in items):
@@ -479,8 +483,7 @@ class TTSTask(Task):
         if mode == "continuation" and rows and rows[0].get("sim_prompt") is not None:
             _plot_similarity(out.parent / f"{out.name}_similarity.png", [r for r in rows if r.get("sim_prompt")
                                                                           is not None])
-        print(format_table(rows, ["mode", "w", "solver", "nfe", "time_grid", "temperature", "wer", "floor", "floor_raw",
-                                  "n", "rtf", "rtf_vocoder", "sim_prompt", "sim_other", "reused"]))
+        print(format_table(rows, _SUMMARY_COLUMNS))
         return rows
 
     # ----------------------------------------------------------------------------------------------- gf sample
