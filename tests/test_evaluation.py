@@ -160,6 +160,20 @@ def test_result_table_keys_resume_and_atomic_writes(tmp_path):
         ResultTable(tmp_path / "bad", resume=True)
 
 
+def test_result_tables_of_two_processes_on_one_file_keep_both_rows(tmp_path):
+    """Two evaluations that write the same ``--out`` at once (e.g. one solver each): neither drops the other's row."""
+    first, second = ResultTable(tmp_path / "t"), ResultTable(tmp_path / "t")  # both start before either writes
+    first.add({"solver": "ancestral"}, key="k_ancestral")
+    second.add({"solver": "euler"}, key="k_euler")
+    first.add({"solver": "ancestral", "temperature": 1.0}, key="k_ancestral_t1")
+    rows = json.loads((tmp_path / "t.json").read_text())
+    assert sorted(r["cell_key"] for r in rows) == ["k_ancestral", "k_ancestral_t1", "k_euler"]
+    assert (tmp_path / "t.csv").read_text().count("\n") == 4  # the CSV holds the same three rows
+    # a table that drops earlier rows (keep_previous=False) still drops them
+    ResultTable(tmp_path / "t", keep_previous=False).add({"solver": "midpoint"}, key="k_mid")
+    assert [r["cell_key"] for r in json.loads((tmp_path / "t.json").read_text())] == ["k_mid"]
+
+
 # --- PeriodicEval -----------------------------------------------------------------------------------------------------
 
 class Recorder(PeriodicEval):

@@ -31,7 +31,7 @@ def load_rows(path: Path) -> list[dict]:
 
 
 def by_solver(rows: list[dict], path: Path) -> dict[str, dict]:
-    """The row of each solver in one table (w = 2 only: the ablation's one guidance weight)."""
+    """The row of each solver in one table (ablate_wer scores one guidance weight, so one row per solver)."""
     out: dict[str, dict] = {}
     for r in rows:
         if r.get("solver") in out:

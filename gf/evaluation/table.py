@@ -10,7 +10,8 @@ has a new key) and the same sampling. A reused row says ``"reused": true``.
 
 Writing: rank 0 holds the rows and writes ``{out}.json`` and ``{out}.csv`` after every cell, each to a temporary
 file moved over the old one (``os.replace``), so an interrupted run leaves a complete table. Rows of the earlier
-file that this run does not recompute are kept (other cells, or rows written before keys existed). JSON rows keep
+file that this run does not recompute are kept (other cells, or rows written before keys existed), and so are
+rows that another process wrote to the same file meanwhile: the file is read again before every write. JSON rows keep
 lists as lists; the CSV writes them as JSON. Under ``torchrun`` rank 0 reads the earlier file and every rank gets
 the done keys (:func:`gf.distributed.broadcast_from_rank0`), so all ranks skip the same cells.
 """
@@ -105,20 +106,26 @@ class ResultTable:
         self.ctx = ctx if ctx is not None else current()
         self.json_path = self.out.with_name(self.out.name + ".json")
         self.csv_path = self.out.with_name(self.out.name + ".csv")
-        previous: list[dict] = []
-        if self.ctx.is_main and self.json_path.is_file() and (resume or keep_previous):
-            try:
-                previous = json.loads(self.json_path.read_text())
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{self.json_path}: not a JSON result table ({e}); move it away or pick another "
-                                 "--out") from None
-            if not isinstance(previous, list):
-                raise ValueError(f"{self.json_path}: expected a JSON list of rows, got {type(previous).__name__}")
+        previous = self._read() if self.ctx.is_main and (resume or keep_previous) else []
         done = {r["cell_key"]: r for r in previous if isinstance(r, dict) and r.get("cell_key")} if resume else {}
         self._done_keys: set[str] = broadcast_from_rank0(set(done), self.ctx)
         self._done = done
         self._previous = previous if keep_previous else []
+        self._keep_previous = keep_previous
         self.rows: list[dict] = []  # this run's rows (computed or reused), in order
+
+    def _read(self) -> list[dict]:
+        """The rows of ``{out}.json`` now ([] when there is none), or a ``ValueError`` naming the file."""
+        if not self.json_path.is_file():
+            return []
+        try:
+            rows = json.loads(self.json_path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{self.json_path}: not a JSON result table ({e}); move it away or pick another "
+                             "--out") from None
+        if not isinstance(rows, list):
+            raise ValueError(f"{self.json_path}: expected a JSON list of rows, got {type(rows).__name__}")
+        return rows
 
     # --- keys ---------------------------------------------------------------------------------------------------
     @staticmethod
@@ -185,6 +192,10 @@ class ResultTable:
         """Write ``{out}.json`` and ``{out}.csv`` atomically (rank 0 only; nothing when there are no rows)."""
         if not self.ctx.is_main:
             return
+        if self._keep_previous:  # rows another process wrote to the same table since this one started stay
+            known = {r.get("cell_key") for r in self._previous + self.rows if isinstance(r, dict)}
+            self._previous += [r for r in self._read() if isinstance(r, dict) and r.get("cell_key")
+                               and r["cell_key"] not in known]
         rows = self.all_rows()
         if not rows:
             return
