@@ -27,9 +27,9 @@ steps, one NFE each (uniform in ``t``; with a discrete-time schedule such as Dec
 
 Here ``x1_hat = (x_t - sigma_t eps_hat) / alpha_t`` (v: ``(alpha_t x_t - sigma_t v_hat) / (alpha_t^2 +
 sigma_t^2)``), optionally clipped to ``[-clip_x1, clip_x1]``. Guidance is linear in the network output and
-the conversions are linear in it too, so guiding eps or v gives the same field. The module's ``temperature``,
-``clip_x1`` and ``ddim_eps`` are its defaults (:meth:`DiffusionModule.default_spec`); a call's
-:class:`gf.evaluation.SampleSpec` replaces them.
+the conversions are linear in it too, so guiding eps or v gives the same field. The module's ``temperature``
+(stored as the core's ``sample_temperature``), ``clip_x1`` and ``ddim_eps`` are its defaults
+(:meth:`DiffusionModule.default_spec`); a call's :class:`gf.evaluation.SampleSpec` replaces them.
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ class DiffusionModule(GuidedFlowModule):
     """Guided DDPM/DDIM: the network predicts the noise ``x0`` instead of the velocity.
 
     Args (beyond :class:`GuidedFlowModule`'s):
-        temperature: noise scale of ancestral ``ddpm`` steps (Decision Diffuser's low temperature; 1.0 = DDPM).
+        temperature: the default noise scale of the stochastic steps (``ddpm``, ``ancestral``, ``sde``; Decision
+            Diffuser's low temperature; 1.0 = DDPM), :class:`GuidedFlowModule`'s ``sample_temperature``.
         clip_x1: clip the predicted data ``x1_hat`` to ``[-clip_x1, clip_x1]`` in ``ddpm``/``ddim`` (``None``: off).
         ode_t_max: the probability-flow ODE evaluates VP coefficients at ``min(t, ode_t_max)``, since
             ``d_sigma_t`` diverges at ``t = 1``.
@@ -89,6 +90,10 @@ class DiffusionModule(GuidedFlowModule):
         compile: bool | dict[str, Any] = False,
         sample_precision: str | None = None,
     ) -> None:
+        try:  # named as this module's option; the base class stores it as sample_temperature
+            temperature = SampleSpec(temperature=temperature).temperature
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{type(self).__name__} temperature: {e}") from None
         super().__init__(
             net=net,
             scheduler=scheduler if scheduler is not None else VPScheduler(),
@@ -102,6 +107,7 @@ class DiffusionModule(GuidedFlowModule):
             nonfinite=nonfinite,
             compile=compile,
             sample_precision=sample_precision,
+            sample_temperature=temperature,
         )
         alpha0 = float(self.scheduler(torch.tensor(0.0)).alpha_t)
         if not alpha0 > 0:
@@ -112,7 +118,7 @@ class DiffusionModule(GuidedFlowModule):
             )
         if prediction not in PREDICTIONS:
             raise ValueError(f"unknown prediction {prediction!r}; choose one of {PREDICTIONS}")
-        self.temperature, self.clip_x1, self.ode_t_max = float(temperature), clip_x1, float(ode_t_max)
+        self.clip_x1, self.ode_t_max = clip_x1, float(ode_t_max)
         if ddim_eps is None:
             ddim_eps = "from_x1"
         if ddim_eps not in DDIM_EPS:
@@ -135,9 +141,9 @@ class DiffusionModule(GuidedFlowModule):
         return out if self.prediction == "epsilon" else self.path.v_to_epsilon(out, x, t)
 
     def default_spec(self) -> SampleSpec:
-        """The checkpoint's sampling defaults, with its ``temperature``, ``clip_x1`` and ``ddim_eps``."""
-        return super().default_spec().replace(temperature=self.temperature, clip_x1=self.clip_x1,
-                                              ddim_eps=self.ddim_eps)
+        """The checkpoint's sampling defaults (its ``temperature`` is the core's ``sample_temperature``), with its
+        ``clip_x1`` and ``ddim_eps``."""
+        return super().default_spec().replace(clip_x1=self.clip_x1, ddim_eps=self.ddim_eps)
 
     def denoiser(self, cond: Any, spec: SampleSpec):
         """``(t, x) -> Denoised(x1_hat, eps_hat)`` from the guided network output (eps or v) directly; ``x1_hat``

@@ -209,6 +209,11 @@ class GuidedFlowModule(LightningModule):
             :func:`gf.time_sampling.loss_weight`).
         sample_time_grid: the default time grid of fixed-step sampling: ``"uniform"`` (the paper's) or
             ``"sway:S"`` (F5-TTS's sway sampling, :mod:`gf.time_grids`).
+        sample_temperature: the default scale ``T`` of the noise that the stochastic samplers inject
+            (:mod:`gf.stochastic`): an ``ancestral``/``ddpm`` step draws ``x_s = mean + T std z`` from the posterior
+            ``q(x_s | x_t, x1_hat)``, an ``sde`` step scales its Brownian increment by ``T``. ``T = 1`` samples the
+            model's own distribution, ``T < 1`` sharpens, ``T = 0`` takes the posterior mean (deterministic); the
+            ODE solvers and ``ddim`` ignore it.
     """
 
     def __init__(
@@ -228,6 +233,7 @@ class GuidedFlowModule(LightningModule):
         train_time: str = "uniform",
         loss_weighting: str = "none",
         sample_time_grid: str = "uniform",
+        sample_temperature: float = 1.0,
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
@@ -238,6 +244,10 @@ class GuidedFlowModule(LightningModule):
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} sample_solver: {e}") from None
         check_steps(sample_steps, f"{type(self).__name__} sample_steps")
+        try:  # the rule for a valid temperature is SampleSpec's
+            sample_temperature = SampleSpec(temperature=sample_temperature).temperature
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{type(self).__name__} sample_temperature: {e}") from None
         self.sample_precision = (None if sample_precision is None else
                                  check_precision(sample_precision, f"{type(self).__name__} sample_precision"))
         if not isinstance(compile, (bool, dict)):
@@ -264,6 +274,7 @@ class GuidedFlowModule(LightningModule):
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} sample_guidance: {e}") from None
         self.sample_steps, self.sample_solver = sample_steps, sample_solver
+        self.sample_temperature = sample_temperature
         try:
             self.sample_time_grid = time_grid_label(sample_time_grid)
         except ValueError as e:
@@ -597,7 +608,7 @@ class GuidedFlowModule(LightningModule):
         """How this module samples when a call says nothing else: its ``sample_*`` arguments (the checkpoint's)."""
         return SampleSpec(solver=self.sample_solver, steps=self.sample_steps, guidance=self.sample_guidance,
                           precision=resolve_sample_precision(self.sample_precision, self._param_device()),
-                          time_grid=self.sample_time_grid)
+                          time_grid=self.sample_time_grid, temperature=self.sample_temperature)
 
     def resolve_spec(self, spec: SampleSpec | None = None, **changes: Any) -> SampleSpec:
         """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``; a precision ``auto``

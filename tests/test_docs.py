@@ -160,7 +160,7 @@ def test_documented_command(doc, cmd, inline):
         script = ROOT / argv[1]
         assert script.is_file(), f"{doc}: no {argv[1]}"
         if len(argv) > 2 and not PLACEHOLDER.search(argv[2]) and "|" not in argv[2]:
-            assert re.search(rf"^\s*{re.escape(argv[2])}\)", script.read_text(), flags=re.M), \
+            assert re.search(rf"^\s*(?:[\w-]+\|)*{re.escape(argv[2])}(?:\|[\w-]+)*\)", script.read_text(), flags=re.M), \
                 f"{doc}: {argv[1]} has no subcommand {argv[2]!r}"
 
 

@@ -93,6 +93,28 @@ def test_python_made_module_records_its_parts(tmp_path):
     assert isinstance(m2.scheduler, VPScheduler) and m2.scheduler.beta_max == 10.0 and m2.p_uncond == 0.1
 
 
+@pytest.mark.parametrize("cls,kwargs", [(GuidedFlowModule, {"sample_solver": "ancestral", "sample_temperature": 0.5}),
+                                         (DiffusionModule, {"sample_solver": "ddpm", "temperature": 0.5})])
+def test_sampling_temperature_default_is_in_the_checkpoint(tmp_path, cls, kwargs):
+    """The module's default temperature reaches its default spec and survives a checkpoint; a call still overrides
+    it; a bad one fails at construction, naming the option."""
+    m = cls(small_net(), data_shape=[2], **kwargs)
+    assert m.default_spec().temperature == 0.5 and m.resolve_spec(temperature=1.0).temperature == 1.0
+    trainer = Trainer(max_steps=1, logger=False, enable_progress_bar=False, enable_checkpointing=False,
+                      enable_model_summary=False, accelerator="cpu", limit_val_batches=0)
+    trainer.fit(m, datamodule=Toy2DMixtureDataModule(num_train=64, batch_size=32))
+    trainer.save_checkpoint(tmp_path / "m.ckpt")
+    assert GuidedFlowModule.load_from_checkpoint(tmp_path / "m.ckpt").default_spec().temperature == 0.5
+    assert GuidedFlowModule(small_net()).default_spec().temperature == 1.0  # the exact sampler unless asked
+    (option,) = [k for k in kwargs if "temperature" in k]
+    with pytest.raises(ValueError, match=f"{cls.__name__} {option}: temperature must be a finite number >= 0"):
+        cls(small_net(), **{**kwargs, option: -1.0})
+    ckpt = torch.load(tmp_path / "m.ckpt", weights_only=False)  # a checkpoint from before the option: T = 1
+    ckpt["hyper_parameters"] = {k: v for k, v in ckpt["hyper_parameters"].items() if "temperature" not in k}
+    torch.save(ckpt, tmp_path / "old.ckpt")
+    assert GuidedFlowModule.load_from_checkpoint(tmp_path / "old.ckpt").default_spec().temperature == 1.0
+
+
 @pytest.mark.parametrize("solver", ["euler", "midpoint", "heun", "rk4", "dopri5"])
 def test_sample_shapes_and_nfe(solver):
     m = GuidedFlowModule(small_net(), scheduler=CosineScheduler(), data_shape=[2])

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The speech results (results/README.md "Zero-shot TTS"), on the eSpeak NG corpus made here, with the CPU recipe.
 #   bash tools/tts_results.sh data      # tools/make_tts_corpus.py -> data/tts/espeak (~2 min)
-#   bash tools/tts_results.sh train     # gf fit -c configs/tts/espeak_cpu.yaml (5,000 steps, ~85 min at the 1 step/s
-#                                       # measured; results/README.md evaluates its step-2,500 checkpoint)
+#   bash tools/tts_results.sh train     # gf fit -c configs/tts/espeak_cpu.yaml (2,500 steps, 77 min in fp32 on 2 cores)
 #   bash tools/tts_results.sh steps     # every saved checkpoint on 40 validation utterances -> results/tts/val/*_steps*
 #   bash tools/tts_results.sh curve     # val/wer of the WER callback (and `steps`) vs step -> results/tts/learning_curve.*
 #   bash tools/tts_results.sh tune      # the inference levers on the validation split (training speakers, held-out
 #                                       # sentences; never the test utterances) -> results/tts/val/*: w, time grid
 #                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
+#   bash tools/tts_results.sh tune_w    # only tune's first sweep, the guidance weight per mode -> results/tts/val/*_w
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
 #                                       # on validation, and with the sampler chosen there -> results/tts/espeak_cpu_*
 #   bash tools/tts_results.sh ablate    # the training levers one at a time at STEPS (default 2,500) steps (each run a
@@ -22,7 +22,8 @@
 #   bash tools/tts_results.sh before    # the first recipe (configs/tts/espeak_cpu_2500.yaml), whose committed
 #                                       # numbers are results/tts/{continuation,text-only}.*: retrain and re-score it
 #   bash tools/tts_results.sh short     # the first recipe's continuation with a 1.5 s prompt
-#   bash tools/tts_results.sh sample    # results/tts/sample.wav for a person to listen to (the checkpoint's defaults)
+#   bash tools/tts_results.sh sample    # results/tts/sample.wav for a person to listen to (the checkpoint's defaults:
+#                                       # ancestral T = 0.5, w = 2, NFE 16 on the sway grid)
 # N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (W_TEXT, W_CONT: of
 # `wer`, chosen on validation); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
 set -euo pipefail
@@ -43,8 +44,9 @@ case "${1:-wer}" in
     $GF fit -c configs/tts/espeak_cpu.yaml --trainer.default_root_dir "$RUN"
     ;;
   steps)
-    # every saved checkpoint on 40 validation utterances (text-only, w = 2): the learning curve's second line (the
-    # committed tables text-only_steps_a / _b are two halves of this, run side by side)
+    # every saved checkpoint on 40 validation utterances (text-only, Euler at w = 2, the WER callback's sampler):
+    # the learning curve's second line (results/tts/recipe_5000_at_2500/val/text-only_steps_a / _b were two halves
+    # of this, run side by side)
     for c in "$RUN"/checkpoints/epoch=*-step=*.ckpt; do
       $GF evaluate --task tts --ckpt "$c" --split val --num-utterances 40 --mode text-only --guidance 2 --solver euler \
         --nfe 16 --time-grid sway:-1 --no-progress --resume --out results/tts/val/text-only_steps
@@ -53,13 +55,14 @@ case "${1:-wer}" in
   curve)
     $PY tools/tts_curve.py --run "$RUN" --out results/tts/learning_curve --eval-rows results/tts/val/text-only_steps*.json
     ;;
-  tune)
+  tune|tune_w)
     mkdir -p results/tts/val
     for mode in ${MODES:-text-only continuation}; do
       P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
       # guidance weight (euler NFE 16 on the sway grid: the recipe's sampler)
       $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance 1,1.5,2,2.5,3 --solver euler --nfe 16 \
         --time-grid sway:-1 --out "results/tts/val/${mode}_w"
+      if [ "$1" = tune_w ]; then continue; fi
       if [ "$mode" = continuation ]; then  # the continuation prompt: the sway grid against the uniform one
         $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance "$W" --solver euler --nfe 16 \
           --time-grid uniform --out "results/tts/val/${mode}_grid"
@@ -80,8 +83,9 @@ case "${1:-wer}" in
     ;;
   wer)
     for mode in ${MODES:-text-only continuation}; do
-      # w chosen on validation per mode (results/tts/val/*_w): 2.5 text-only, 2 continuation
-      WM=$([ "$mode" = text-only ] && echo "${W_TEXT:-2.5}" || echo "${W_CONT:-2}")
+      # w chosen on validation per mode (results/tts/val/*_w, `tune_w`): 3 for both (the 5,000-step schedule's
+      # step-2,500 checkpoint had chosen 2.5 text-only, 2 continuation)
+      WM=$([ "$mode" = text-only ] && echo "${W_TEXT:-3}" || echo "${W_CONT:-3}")
       $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
         --nfe 16 --time-grid sway:-1 $NARG --no-progress --out "results/tts/espeak_cpu_$mode"
       # the sampler chosen on validation (ancestral, T = 0.5, at w = 2), and text-only's Euler at the recipe's w = 2
@@ -168,6 +172,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|wer|ablate|ablate_wer|ablate_table|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|ablate|ablate_wer|ablate_table|bench|before|short|sample" >&2; exit 2
     ;;
 esac

@@ -1,23 +1,26 @@
 # Zero-shot TTS on the eSpeak NG corpus made by tools/make_tts_corpus.py: a Voicebox-style infilling guided flow
-# (FM-OT) with frame-aligned phones and a jointly trained duration model, sized for 2 CPU cores: 5,000 steps, about
-# 85 min at the 1 step/s measured here (results/README.md evaluates its step-2,500 checkpoint; the run was cut).
+# (FM-OT) with frame-aligned phones and a jointly trained duration model, sized for 2 CPU cores without native bf16:
+# 2,500 steps, 77 min at the 0.52-0.58 steps/s measured in fp32 on 2 AMD EPYC cores (validation and the WER
+# callback included). A CPU with native bf16 ran 1 step/s; there the schedule can be doubled with --trainer.max_steps 5000
+# (the learning rate's cosine follows max_steps).
 #   python tools/make_tts_corpus.py --out data/tts/espeak            (~2 min: 4,000 + 100 + 120 utterances)
 #   gf fit -c configs/tts/espeak_cpu.yaml [--data.init_args.manifest data/tts/espeak/manifest.jsonl]
 #   gf evaluate --task tts --ckpt runs/tts/espeak_cpu --mode continuation,text-only --guidance 1,2 --nfe 16
-#       (the sampler below; --solver ancestral --temperature 0.5 did better on validation and test)
+#       (the sampler below, ancestral T = 0.5; --solver euler for the ODE, which did worse on validation and test)
 # What changed from the first recipe (configs/tts/espeak_cpu_2500.yaml; results/README.md has both):
 #  * training items as long as the test utterances: up to 4 utterances of a speaker joined, crops of 704 frames
 #    (11.3 s; the training utterances average 2.8 s, the held-out test ones 6.8 s);
 #  * a masked span of 40-100 % of the frames, so a 3 s prompt of a 6.8 s utterance (42 % context) is in training;
 #  * logit-normal training times (SD3, F5-TTS) and warmup + cosine decay of the learning rate (OneCycleLR);
-#  * sampling: euler NFE 16 with F5-TTS's sway sampling of the time grid (s = -1), bf16 where native.
+#  * sampling: NFE 16 with F5-TTS's sway sampling of the time grid (s = -1), ancestral steps at T = 0.5 (the first
+#    recipe: midpoint NFE 32 on the uniform grid), bf16 where native.
 # The mel front-end (data.init_args.frontend) is stored in the checkpoint and shared with the vocoder.
 seed_everything: 0
 trainer:
   default_root_dir: runs/tts/espeak_cpu
   # max_time is a safety stop only: Lightning stops there without writing a checkpoint, so the newest is the last
   # every_n_train_steps one.
-  max_steps: 5000
+  max_steps: 2500
   max_time: "00:01:30:00"
   max_epochs: -1
   accelerator: auto
@@ -91,10 +94,13 @@ model:
         cycle_momentum: false
         div_factor: 25.0
         final_div_factor: 100.0
+    # gf sample's defaults: the sampler of the best test rows (results/README.md), chosen on validation: ancestral
+    # posterior steps at temperature 0.5, w = 2, 16 NFE on F5-TTS's sway grid (more steps near the noise end)
     sample_guidance: 2.0
-    sample_steps: 16  # euler: NFE 16
-    sample_solver: euler
-    sample_time_grid: sway:-1  # F5-TTS's sway sampling: more steps near the noise end
+    sample_steps: 16
+    sample_solver: ancestral
+    sample_temperature: 0.5
+    sample_time_grid: sway:-1
 data:
   class_path: datamodules.mel.MelDataModule
   init_args:

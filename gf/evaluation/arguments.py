@@ -75,7 +75,8 @@ def add_sampler_arguments(parser: argparse.ArgumentParser, guidance_default: Seq
                                  "rounded down (and said so) when it does not divide")
     parser.add_argument("--temperature", type=float_list, default=None,
                         help="comma-separated noise scales T of the injected noise of ancestral/ddpm/sde (1: the "
-                             "exact sampler; < 1 sharpens); default: the checkpoint's (1, or a DDPM's temperature)")
+                             "exact sampler; < 1 sharpens); default: the checkpoint's sample_temperature (a DDPM's "
+                             "temperature; 1 unless set)")
     parser.add_argument("--noise-std", type=float_list, default=None,
                         help="comma-separated std nu of the starting noise N(0, nu^2 I) (default 1)")
     parser.add_argument("--sde-diffusion", type=str_list, default=None,

@@ -99,8 +99,9 @@ class TTSFlowModule(GuidedFlowModule):
             synthesis is in the training distribution.
         mask_fraction: the masked span covers ``U(mask_fraction)`` of the frames (Voicebox: 70-100%).
         duration_*: the duration model's size; ``duration_weight`` scales its loss in the joint objective.
-        sample_steps, sample_solver, sample_time_grid: defaults for synthesis (e.g. euler with 16 steps = 16 NFE on
-            F5-TTS's sway grid ``sway:-1``, :mod:`gf.time_grids`).
+        sample_steps, sample_solver, sample_time_grid, sample_temperature: defaults for synthesis (e.g. euler with
+            16 steps = 16 NFE on F5-TTS's sway grid ``sway:-1``, :mod:`gf.time_grids`; ``ancestral`` at temperature
+            0.5).
         nonfinite: ``"error"`` or ``"skip"`` for a non-finite training loss (:class:`gf.module.GuidedFlowModule`).
         train_time, loss_weighting: the distribution of training times (e.g. ``logit_normal:0:1``, as F5-TTS) and
             the loss weighting (:mod:`gf.time_sampling`).
@@ -130,12 +131,13 @@ class TTSFlowModule(GuidedFlowModule):
         train_time: str = "uniform",
         loss_weighting: str = "none",
         sample_time_grid: str = "uniform",
+        sample_temperature: float = 1.0,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
                          sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
                          sample_precision=sample_precision, train_time=train_time, loss_weighting=loss_weighting,
-                         sample_time_grid=sample_time_grid)
+                         sample_time_grid=sample_time_grid, sample_temperature=sample_temperature)
         lo, hi = (float(v) for v in mask_fraction)
         if not 0.0 < lo <= hi <= 1.0:
             raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")
