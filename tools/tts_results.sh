@@ -7,7 +7,8 @@
 #   bash tools/tts_results.sh tune      # the inference levers on the validation split (training speakers, held-out
 #                                       # sentences; never the test utterances) -> results/tts/val/*: w, time grid
 #                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
-#   bash tools/tts_results.sh tune_w    # only tune's first sweep, the guidance weight per mode -> results/tts/val/*_w
+#   bash tools/tts_results.sh tune_w    # only tune's first sweeps, the guidance weight per mode for Euler and for the
+#                                       # recipe's ancestral T = 0.5 -> results/tts/val/*_w, *_ancestral_w
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
 #                                       # on validation, and with the sampler chosen there -> results/tts/espeak_cpu_*
 #   bash tools/tts_results.sh ablate    # the training levers one at a time at STEPS (default 2,500) steps (each run a
@@ -24,8 +25,8 @@
 #   bash tools/tts_results.sh short     # the first recipe's continuation with a 1.5 s prompt
 #   bash tools/tts_results.sh sample    # results/tts/sample.wav for a person to listen to (the checkpoint's defaults:
 #                                       # ancestral T = 0.5, w = 2, NFE 16 on the sway grid)
-# N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (W_TEXT, W_CONT: of
-# `wer`, chosen on validation); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
+# N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (W_TEXT, W_CONT,
+# W_ANC: of `wer`, chosen on validation); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONWARNINGS=ignore
@@ -62,6 +63,9 @@ case "${1:-wer}" in
       # guidance weight (euler NFE 16 on the sway grid: the recipe's sampler)
       $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance 1,1.5,2,2.5,3 --solver euler --nfe 16 \
         --time-grid sway:-1 --out "results/tts/val/${mode}_w"
+      # and for the recipe's sampler (ancestral, T = 0.5)
+      $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance 1.5,2,2.5,3 --solver ancestral \
+        --temperature 0.5 --nfe 16 --time-grid sway:-1 --out "results/tts/val/${mode}_ancestral_w"
       if [ "$1" = tune_w ]; then continue; fi
       if [ "$mode" = continuation ]; then  # the continuation prompt: the sway grid against the uniform one
         $GF evaluate --task tts --ckpt "$RUN" $VAL --mode $mode $P --guidance "$W" --solver euler --nfe 16 \
@@ -88,10 +92,15 @@ case "${1:-wer}" in
       WM=$([ "$mode" = text-only ] && echo "${W_TEXT:-3}" || echo "${W_CONT:-3}")
       $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
         --nfe 16 --time-grid sway:-1 $NARG --no-progress --out "results/tts/espeak_cpu_$mode"
-      # the sampler chosen on validation (ancestral, T = 0.5, at w = 2), and text-only's Euler at the recipe's w = 2
-      S=$([ "$mode" = text-only ] && echo "euler,ancestral" || echo "ancestral")
-      $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance 2 --solver "$S" \
-        --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress --resume --out "results/tts/espeak_cpu_$mode"
+      # the sampler chosen on validation (ancestral, T = 0.5) at w = 2 and at its w chosen on validation
+      # (results/tts/val/*_ancestral_w: 2.5 for both modes), and text-only's Euler at the WER callback's w = 2
+      $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "2,${W_ANC:-2.5}" \
+        --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress --resume \
+        --out "results/tts/espeak_cpu_$mode"
+      if [ "$mode" = text-only ]; then
+        $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance 2 --solver euler --nfe 16 \
+          --time-grid sway:-1 $NARG --no-progress --resume --out "results/tts/espeak_cpu_$mode"
+      fi
     done
     ;;
   ablate)
