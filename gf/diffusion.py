@@ -70,6 +70,8 @@ class DiffusionModule(GuidedFlowModule):
             Without clipping the two are the same (step 6,000, unclipped: 0.992 at w = 2).
     """
 
+    _temperature_option = "temperature"  # stored as the core's sample_temperature
+
     def __init__(
         self,
         net: nn.Module,
@@ -90,10 +92,6 @@ class DiffusionModule(GuidedFlowModule):
         compile: bool | dict[str, Any] = False,
         sample_precision: str | None = None,
     ) -> None:
-        try:  # named as this module's option; the base class stores it as sample_temperature
-            temperature = SampleSpec(temperature=temperature).temperature
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{type(self).__name__} temperature: {e}") from None
         super().__init__(
             net=net,
             scheduler=scheduler if scheduler is not None else VPScheduler(),

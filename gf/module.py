@@ -216,6 +216,9 @@ class GuidedFlowModule(LightningModule):
             ODE solvers and ``ddim`` ignore it.
     """
 
+    #: the init argument that sets ``sample_temperature`` (errors name it; DiffusionModule calls it ``temperature``)
+    _temperature_option = "sample_temperature"
+
     def __init__(
         self,
         net: nn.Module,
@@ -247,7 +250,7 @@ class GuidedFlowModule(LightningModule):
         try:  # the rule for a valid temperature is SampleSpec's
             sample_temperature = SampleSpec(temperature=sample_temperature).temperature
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{type(self).__name__} sample_temperature: {e}") from None
+            raise ValueError(f"{type(self).__name__} {self._temperature_option}: {e}") from None
         self.sample_precision = (None if sample_precision is None else
                                  check_precision(sample_precision, f"{type(self).__name__} sample_precision"))
         if not isinstance(compile, (bool, dict)):

@@ -89,18 +89,15 @@ case "${1:-wer}" in
     for mode in ${MODES:-text-only continuation}; do
       # w chosen on validation per mode (results/tts/val/*_w, `tune_w`): 3 for both (the 5,000-step schedule's
       # step-2,500 checkpoint had chosen 2.5 text-only, 2 continuation)
-      WM=$([ "$mode" = text-only ] && echo "${W_TEXT:-3}" || echo "${W_CONT:-3}")
+      # (and text-only also at the WER callback's w = 2)
+      WM=$([ "$mode" = text-only ] && echo "2,${W_TEXT:-3}" || echo "${W_CONT:-3}")
       $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
         --nfe 16 --time-grid sway:-1 $NARG --no-progress --out "results/tts/espeak_cpu_$mode"
       # the sampler chosen on validation (ancestral, T = 0.5) at w = 2 and at its w chosen on validation
-      # (results/tts/val/*_ancestral_w: 2.5 for both modes), and text-only's Euler at the WER callback's w = 2
+      # (results/tts/val/*_ancestral_w: 2.5 for both modes)
       $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "2,${W_ANC:-2.5}" \
         --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress --resume \
         --out "results/tts/espeak_cpu_$mode"
-      if [ "$mode" = text-only ]; then
-        $GF evaluate --task tts --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance 2 --solver euler --nfe 16 \
-          --time-grid sway:-1 $NARG --no-progress --resume --out "results/tts/espeak_cpu_$mode"
-      fi
     done
     ;;
   ablate)
