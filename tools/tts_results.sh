@@ -36,7 +36,7 @@ RUN=${RUN:-runs/tts/espeak_cpu}
 W=${W:-2}
 NARG=$([ -n "${N:-}" ] && echo "--num-utterances $N" || echo "")
 VAL="--split val --no-progress $NARG"
-ALL_LEVERS="reference min_frames no_join mask_70"  # the levers results/README.md reports
+ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr"  # the levers results/README.md reports
 case "${1:-wer}" in
   data)
     $PY tools/make_tts_corpus.py --out data/tts/espeak --seed 0
