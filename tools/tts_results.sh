@@ -37,7 +37,7 @@ RUN=${RUN:-runs/tts/espeak_cpu}
 W=${W:-2}
 NARG=$([ -n "${N:-}" ] && echo "--num-utterances $N" || echo "")
 VAL="--split val --no-progress $NARG"
-ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr"  # the levers results/README.md reports
+ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr wide deep"  # the levers results/README.md reports
 case "${1:-wer}" in
   data)
     $PY tools/make_tts_corpus.py --out data/tts/espeak --seed 0
@@ -112,8 +112,8 @@ case "${1:-wer}" in
         mask_70) ARGS=(--model.init_args.mask_fraction "[0.7, 1.0]") ;;            # the first recipe's masks
         uniform_time) ARGS=(--model.init_args.train_time uniform) ;;              # t ~ U(0, 1) in training
         constant_lr) ARGS=(--model.init_args.lr_scheduler null) ;;                # no warmup, no decay
-        # width against depth at the recipe's cost per step: side by side on one thread each, the recipe's net ran
-        # 0.198 steps/s, wide 0.201, deep 0.193, so equal steps are equal wall time within 4%
+        # width against depth at about the recipe's cost per step: 75 steps side by side on one thread each ran the
+        # recipe's net at 0.198 steps/s, wide 0.201, deep 0.193; the 1,500-step runs side by side: wide 0.36, deep 0.33
         wide) ARGS=(--model.init_args.net.init_args.d_model 240 --model.init_args.net.init_args.num_layers 4) ;;
         deep) ARGS=(--model.init_args.net.init_args.d_model 160 --model.init_args.net.init_args.num_layers 8) ;;
         *) echo "tts_results.sh ablate: unknown lever '$1' (reference, min_frames, no_join, mask_70, uniform_time," \
