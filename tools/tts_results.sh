@@ -25,7 +25,8 @@
 #   bash tools/tts_results.sh short     # the first recipe's continuation with a 1.5 s prompt
 #   bash tools/tts_results.sh sample    # results/tts/sample.wav for a person to listen to (the checkpoint's defaults:
 #                                       # ancestral T = 0.5, w = 2, NFE 16 on the sway grid)
-# Every gf evaluate here is --resume'd: a rerun computes only the cells (weights hash + settings) not in its table.
+# Every gf evaluate here goes through $EVAL, which --resume's it: a rerun computes only the cells (weights hash +
+# settings) not in its table.
 # N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (W_TEXT, W_CONT,
 # W_ANC: of `wer`, chosen on validation); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
 set -euo pipefail
@@ -35,6 +36,7 @@ GF=.venv/bin/gf
 PY=.venv/bin/python
 RUN=${RUN:-runs/tts/espeak_cpu}
 W=${W:-2}
+EVAL="$GF evaluate --task tts --resume"  # every evaluation below: reruns reuse the cells their table has
 NARG=$([ -n "${N:-}" ] && echo "--num-utterances $N" || echo "")
 VAL="--split val --no-progress $NARG"
 ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr wide deep"  # the levers results/README.md reports
@@ -50,8 +52,8 @@ case "${1:-wer}" in
     # the learning curve's second line (results/tts/recipe_5000_at_2500/val/text-only_steps_a / _b were two halves
     # of this, run side by side)
     for c in "$RUN"/checkpoints/epoch=*-step=*.ckpt; do
-      $GF evaluate --task tts --ckpt "$c" --split val --num-utterances 40 --mode text-only --guidance 2 --solver euler \
-        --nfe 16 --time-grid sway:-1 --no-progress --resume --out results/tts/val/text-only_steps
+      $EVAL --ckpt "$c" --split val --num-utterances 40 --mode text-only --guidance 2 --solver euler \
+        --nfe 16 --time-grid sway:-1 --no-progress --out results/tts/val/text-only_steps
     done
     ;;
   curve)
@@ -62,27 +64,27 @@ case "${1:-wer}" in
     for mode in ${MODES:-text-only continuation}; do
       P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
       # guidance weight (euler NFE 16 on the sway grid: the recipe's sampler)
-      $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode $P --guidance 1,1.5,2,2.5,3 --solver euler --nfe 16 \
+      $EVAL --ckpt "$RUN" $VAL --mode $mode $P --guidance 1,1.5,2,2.5,3 --solver euler --nfe 16 \
         --time-grid sway:-1 --out "results/tts/val/${mode}_w"
       # and for the recipe's sampler (ancestral, T = 0.5)
-      $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode $P --guidance 1.5,2,2.5,3 --solver ancestral \
+      $EVAL --ckpt "$RUN" $VAL --mode $mode $P --guidance 1.5,2,2.5,3 --solver ancestral \
         --temperature 0.5 --nfe 16 --time-grid sway:-1 --out "results/tts/val/${mode}_ancestral_w"
       if [ "$1" = tune_w ]; then continue; fi
       if [ "$mode" = continuation ]; then  # the continuation prompt: the sway grid against the uniform one
-        $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode $P --guidance "$W" --solver euler --nfe 16 \
+        $EVAL --ckpt "$RUN" $VAL --mode $mode $P --guidance "$W" --solver euler --nfe 16 \
           --time-grid uniform --out "results/tts/val/${mode}_grid"
         continue
       fi
       # time grid x NFE
-      $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode --guidance "$W" --solver euler --nfe 8,16,32 \
+      $EVAL --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver euler --nfe 8,16,32 \
         --time-grid uniform,sway:-1 --out "results/tts/val/${mode}_grid"
       # midpoint at NFE 16, the stochastic samplers at T = 0.5, the guidance interval (no null forward after t = 0.5)
-      $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode --guidance "$W" --solver midpoint,ancestral,sde --nfe 16 \
+      $EVAL --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver midpoint,ancestral,sde --nfe 16 \
         --temperature 0.5 --time-grid sway:-1 --out "results/tts/val/${mode}_samplers"
-      $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode --guidance "interval:$W:0:0.5" --solver euler --nfe 16 \
+      $EVAL --ckpt "$RUN" $VAL --mode $mode --guidance "interval:$W:0:0.5" --solver euler --nfe 16 \
         --time-grid sway:-1 --out "results/tts/val/${mode}_interval"
       # Griffin-Lim iterations (the floor is re-scored through them)
-      $GF evaluate --task tts --ckpt "$RUN" --resume $VAL --mode $mode --guidance "$W" --solver euler --nfe 16 \
+      $EVAL --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver euler --nfe 16 \
         --time-grid sway:-1 --vocoder griffinlim:32 --out "results/tts/val/${mode}_gl32"
     done
     ;;
@@ -92,11 +94,11 @@ case "${1:-wer}" in
       # step-2,500 checkpoint had chosen 2.5 text-only, 2 continuation)
       # (and text-only also at the WER callback's w = 2)
       WM=$([ "$mode" = text-only ] && echo "2,${W_TEXT:-3}" || echo "${W_CONT:-3}")
-      $GF evaluate --task tts --ckpt "$RUN" --resume --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
+      $EVAL --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
         --nfe 16 --time-grid sway:-1 $NARG --no-progress --out "results/tts/espeak_cpu_$mode"
       # the sampler chosen on validation (ancestral, T = 0.5) at w = 2 and at its w chosen on validation
       # (results/tts/val/*_ancestral_w: 2.5 for both modes)
-      $GF evaluate --task tts --ckpt "$RUN" --resume --mode "$mode" --prompt-seconds 3 --guidance "2,${W_ANC:-2.5}" \
+      $EVAL --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "2,${W_ANC:-2.5}" \
         --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress \
         --out "results/tts/espeak_cpu_$mode"
     done
@@ -140,12 +142,12 @@ case "${1:-wer}" in
     for lever in ${LEVERS:-$ALL_LEVERS}; do
       for mode in ${MODES:-text-only continuation}; do
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
-        $GF evaluate --task tts --ckpt "runs/tts/ablate_$lever" --resume --split val --num-utterances 40 --mode $mode $P \
+        $EVAL --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode $mode $P \
           --guidance 2 --solver euler --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/ablation/val_${lever}_$mode"
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 3" || echo "")
         S=$([ "$mode" = continuation ] && echo "${CONT_SOLVERS:-euler,ancestral}" || echo euler,ancestral)
         T=$([[ "$S" == *ancestral* ]] && echo "--temperature 0.5" || echo "")  # only a stochastic solver reads it
-        $GF evaluate --task tts --ckpt "runs/tts/ablate_$lever" --resume $NARG --mode $mode $P --guidance 2 \
+        $EVAL --ckpt "runs/tts/ablate_$lever" $NARG --mode $mode $P --guidance 2 \
           --solver "$S" $T --nfe 16 --time-grid sway:-1 --no-progress \
           --out "results/tts/ablation/test_${lever}_$mode"
       done
@@ -165,13 +167,13 @@ case "${1:-wer}" in
   before)
     $GF fit -c configs/tts/espeak_cpu_2500.yaml
     for mode in continuation text-only; do
-      $GF evaluate --task tts --ckpt runs/tts/espeak_cpu_2500 --mode "$mode" --prompt-seconds 3 \
+      $EVAL --ckpt runs/tts/espeak_cpu_2500 --mode "$mode" --prompt-seconds 3 \
         --guidance 1.0,1.4,1.8,2.2,2.6,3.0 --nfe 32 --solver midpoint $NARG --out "results/tts/$mode"
     done
     ;;
   short)
     # the first recipe's continuation with a 1.5 s prompt (results/README.md, "The first recipe")
-    $GF evaluate --task tts --ckpt runs/tts/espeak_cpu_2500 --mode continuation --prompt-seconds 1.5 \
+    $EVAL --ckpt runs/tts/espeak_cpu_2500 --mode continuation --prompt-seconds 1.5 \
       --guidance 1.0,1.8,3.0 --nfe 32 --solver midpoint $NARG --out results/tts/continuation_p1.5
     ;;
   sample)
