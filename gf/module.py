@@ -208,7 +208,8 @@ class GuidedFlowModule(LightningModule):
         loss_weighting: ``"none"`` (the paper's) or ``"v"`` (the velocity error weighted into v-prediction's loss;
             :func:`gf.time_sampling.loss_weight`).
         sample_time_grid: the default time grid of fixed-step sampling: ``"uniform"`` (the paper's) or
-            ``"sway:S"`` (F5-TTS's sway sampling, :mod:`gf.time_grids`).
+            ``"sway:S"`` (F5-TTS's sway sampling) or ``"snr-cosine:T"`` (a ``T``-step cosine DDPM's noise levels on
+            this path), :mod:`gf.time_grids`.
         sample_temperature: the default scale ``T`` of the noise that the stochastic samplers inject
             (:mod:`gf.stochastic`): an ``ancestral``/``ddpm`` step draws ``x_s = mean + T std z`` from the posterior
             ``q(x_s | x_t, x1_hat)``, an ``sde`` step scales its Brownian increment by ``T``. ``T = 1`` samples the
@@ -659,7 +660,8 @@ class GuidedFlowModule(LightningModule):
         if not spec.is_path_sampler:
             if uniform or spec.solver in ADAPTIVE_METHODS:
                 return None
-            return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device)
+            return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device,
+                                                        scheduler=self.scheduler)
         if getattr(self.scheduler, "discrete", False):  # the trained diffusion steps, respaced to `steps`
             if not uniform:
                 raise ValueError(f"time_grid {spec.time_grid!r}: {spec.solver} on a discrete-time schedule "
@@ -671,7 +673,8 @@ class GuidedFlowModule(LightningModule):
                                  f"steps ({type(self.scheduler).__name__}(num_timesteps={knots})); give steps in "
                                  f"1..{knots}")
             return self.scheduler.grid(spec.steps, device=like.device, dtype=like.dtype)
-        return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device)
+        return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device,
+                                                    scheduler=self.scheduler)
 
     def _noise(self, cond: Any, num_samples: int | None, shape: Sequence[int] | None, noise_std: float,
                generator: torch.Generator | None) -> Tensor:

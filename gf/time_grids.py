@@ -12,6 +12,19 @@ NFE elsewhere along the path:
   ``S < 0`` puts more steps near ``t = 0`` (the noise end, where the flow decides the coarse layout of the
   sample), ``S > 0`` near the data end; ``S = 0`` is uniform. Its derivative ``1 + S (1 - (pi/2) sin(pi u / 2))``
   is >= 0 on ``[0, 1]`` for ``|S| <= 1``, so the grid increases; beyond that it would not, which is an error.
+* ``snr-cosine:T`` -- a DDPM baseline's noise levels on the model's own path: the ``K`` respaced knots of a
+  ``T``-step cosine schedule (Nichol & Dhariwal 2021; Decision Diffuser's, ``T = 200``, the steps
+  :meth:`gf.paths.DiscreteScheduler.grid` samples on), each moved to the flow time of equal signal-to-noise
+  ratio on the model's scheduler::
+
+      alpha_t / sigma_t = sqrt(alpha_bar_k / (1 - alpha_bar_k)),    on FM-OT  t = r / (1 + r),  r = that ratio,
+
+  with ``t_0 = 0`` (the noisiest knot has ``alpha_bar ~ 6e-8`` at ``T = 200``) and ``t_K = 1``. Samplers whose steps
+  depend on the path only through its SNR (``ancestral`` / ``ddpm`` posterior steps; ``ddim``, and so ``euler`` on
+  FM-OT) then take the DDPM sampler's steps, rescaled (on FM-OT the flow's ``x_t`` is the DDPM's ``x_k /
+  (sqrt(alpha_bar_k) + sqrt(1 - alpha_bar_k))``): a flow and a DDPM with the same data prediction give the same
+  samples, so a comparison on this grid leaves training as the only difference. It needs the model's scheduler
+  (:meth:`TimeGrid.grid`'s ``scheduler``).
 
 Specs are strings (:func:`parse_time_grid`), so that they travel in a :class:`gf.evaluation.SampleSpec` and on the
 command line (``--time-grid sway:-1``). A grid is for fixed-step ODE solvers and the path samplers on a continuous
@@ -27,22 +40,38 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["TimeGrid", "UniformGrid", "SwayGrid", "parse_time_grid", "time_grid_label"]
+from gf.paths import CosineDiffusionScheduler, Scheduler
+
+__all__ = ["TimeGrid", "WarpedGrid", "UniformGrid", "SwayGrid", "SNRMatchedGrid", "parse_time_grid",
+           "time_grid_label"]
+
+GRID_SPECS = "'uniform', 'sway:S' (F5-TTS's sway sampling, -1 <= S <= 1) or 'snr-cosine:T' (a T-step DDPM's knots)"
 
 
 class TimeGrid(ABC):
     """``N + 1`` increasing flow times from 0 to 1 for ``N`` steps."""
 
     @abstractmethod
-    def warp(self, u: Tensor) -> Tensor:
-        """The grid's time at uniform position ``u`` in ``[0, 1]`` (``warp(0) = 0``, ``warp(1) = 1``)."""
+    def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
+             scheduler: Scheduler | None = None) -> Tensor:
+        """``(steps + 1,)`` increasing times, exactly 0 and 1 at the ends; ``scheduler`` is the model's path (only
+        grids defined by the path's signal-to-noise ratio read it)."""
 
     @property
     @abstractmethod
     def label(self) -> str:
         """The spec string (:func:`parse_time_grid` of it gives this grid back)."""
 
-    def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> Tensor:
+
+class WarpedGrid(TimeGrid):
+    """A grid that warps uniform positions, ``t_i = warp(i / N)``, the same on every path."""
+
+    @abstractmethod
+    def warp(self, u: Tensor) -> Tensor:
+        """The grid's time at uniform position ``u`` in ``[0, 1]`` (``warp(0) = 0``, ``warp(1) = 1``)."""
+
+    def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
+             scheduler: Scheduler | None = None) -> Tensor:
         """``(steps + 1,)`` times ``warp(i / steps)``, computed in float64, ends exactly 0 and 1."""
         u = torch.linspace(0.0, 1.0, int(steps) + 1, dtype=torch.float64)
         t = self.warp(u)
@@ -51,13 +80,14 @@ class TimeGrid(ABC):
 
 
 @dataclass(frozen=True)
-class UniformGrid(TimeGrid):
+class UniformGrid(WarpedGrid):
     """``t_i = i / N`` (the paper's)."""
 
     def warp(self, u: Tensor) -> Tensor:
         return u
 
-    def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> Tensor:
+    def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
+             scheduler: Scheduler | None = None) -> Tensor:
         """``torch.linspace(0, 1, steps + 1)`` in ``dtype``: the grid the path samplers always used, bit for bit."""
         return torch.linspace(0.0, 1.0, int(steps) + 1, dtype=dtype, device=device)
 
@@ -67,7 +97,7 @@ class UniformGrid(TimeGrid):
 
 
 @dataclass(frozen=True)
-class SwayGrid(TimeGrid):
+class SwayGrid(WarpedGrid):
     """F5-TTS's sway sampling ``t = u + S (cos(pi u / 2) - 1 + u)`` (module docstring), ``-1 <= S <= 1``."""
 
     s: float = -1.0
@@ -87,8 +117,56 @@ class SwayGrid(TimeGrid):
         return f"sway:{self.s:.15g}"
 
 
+@dataclass(frozen=True)
+class SNRMatchedGrid(TimeGrid):
+    """``snr-cosine:T``: a ``T``-step cosine DDPM's respaced knots at the model path's times of equal SNR (module
+    docstring); ``T = 200`` is Decision Diffuser's schedule."""
+
+    num_timesteps: int = 200
+
+    def __post_init__(self) -> None:
+        if isinstance(self.num_timesteps, bool) or int(self.num_timesteps) != self.num_timesteps or self.num_timesteps < 1:
+            raise ValueError(f"snr-cosine:T needs an integer number of diffusion steps T >= 1, got {self.num_timesteps!r}")
+        object.__setattr__(self, "num_timesteps", int(self.num_timesteps))
+
+    def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
+             scheduler: Scheduler | None = None) -> Tensor:
+        """The knots of :meth:`gf.paths.DiscreteScheduler.grid` (``steps`` of ``T``), each at the time ``t`` of
+        ``scheduler`` whose ``alpha_t / sigma_t`` equals the knot's ``sqrt(alpha_bar / (1 - alpha_bar))`` (bisection
+        in float64: every Gaussian path's SNR increases with ``t``); ``t_0 = 0``, ``t_K = 1``."""
+        if scheduler is None:
+            raise ValueError(f"time grid {self.label!r} is defined by the model path's signal-to-noise ratio: pass "
+                             "the model's scheduler")
+        if getattr(scheduler, "discrete", False):
+            raise ValueError(f"time grid {self.label!r}: {scheduler!r} is a discrete-time DDPM schedule, which steps "
+                             "on its own trained knots; the grid is for continuous paths (FM-OT, FM-CS, VP)")
+        if not 1 <= int(steps) <= self.num_timesteps:
+            raise ValueError(f"time grid {self.label!r} has {self.num_timesteps} knots: give 1..{self.num_timesteps} "
+                             f"steps, got {steps}")
+        reference = CosineDiffusionScheduler(self.num_timesteps)
+        knots = reference.grid(steps, dtype=torch.float64)
+        c = reference(knots[1:-1])
+        target = torch.log(c.alpha_t) - torch.log(c.sigma_t)
+        lo, hi = torch.zeros_like(target), torch.ones_like(target)
+        for _ in range(60):  # 2^-60: below float64's resolution of t
+            mid = 0.5 * (lo + hi)
+            m = scheduler(mid)
+            below = (torch.log(m.alpha_t) - torch.log(m.sigma_t)) < target
+            lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+        t = torch.cat([torch.zeros(1, dtype=torch.float64), 0.5 * (lo + hi), torch.ones(1, dtype=torch.float64)])
+        if not bool((t[1:] > t[:-1]).all()):
+            raise ValueError(f"time grid {self.label!r} with {steps} steps is not increasing on {scheduler!r}: its SNR "
+                             "range does not hold the schedule's knots (give fewer steps or another grid)")
+        return t.to(dtype=dtype, device=device)
+
+    @property
+    def label(self) -> str:
+        return f"snr-cosine:{self.num_timesteps}"
+
+
 def parse_time_grid(spec: str | TimeGrid | None) -> TimeGrid:
-    """``"uniform"`` (also ``None``) or ``"sway:S"`` (``"sway"`` alone: ``S = -1``, F5-TTS's default)."""
+    """``"uniform"`` (also ``None``), ``"sway:S"`` (``"sway"`` alone: ``S = -1``, F5-TTS's default) or
+    ``"snr-cosine:T"`` (``"snr-cosine"`` alone: ``T = 200``, Decision Diffuser's)."""
     if isinstance(spec, TimeGrid):
         return spec
     if spec is None:
@@ -105,7 +183,15 @@ def parse_time_grid(spec: str | TimeGrid | None) -> TimeGrid:
         except ValueError:
             raise ValueError(f"time grid {spec!r}: expected sway:S with S a number in [-1, 1]") from None
         return SwayGrid(s)
-    raise ValueError(f"time grid {spec!r}: expected 'uniform' or 'sway:S' (F5-TTS's sway sampling, -1 <= S <= 1)")
+    if head == "snr-cosine":
+        if not arg:
+            return SNRMatchedGrid()
+        try:
+            steps = int(arg)
+        except ValueError:
+            raise ValueError(f"time grid {spec!r}: expected snr-cosine:T with T an integer >= 1") from None
+        return SNRMatchedGrid(steps)
+    raise ValueError(f"time grid {spec!r}: expected {GRID_SPECS}")
 
 
 def time_grid_label(spec: str | TimeGrid | None) -> str:

@@ -39,7 +39,7 @@ def test_spec_fields_name_what_the_solver_reads(solver):
     ({"clip_x1": 0}, "clip_x1 must be"), ({"ddim_eps": "x"}, "ddim_eps"), ({"sde_diffusion": "x"}, "sde_diffusion"),
     ({"sde_last_step": "x"}, "sde_last_step"), ({"precision": "16"}, "precision"), ({"guidance": float("nan")}, "finite"),
     ({"seed": 1.5}, "seed must be an integer"), ({"time_grid": "sway:-2"}, "in \\[-1, 1\\]"),
-    ({"time_grid": "cosine"}, "expected 'uniform' or 'sway:S'"),
+    ({"time_grid": "cosine"}, "expected 'uniform', 'sway:S'"),
 ])
 def test_spec_refuses_bad_values(bad, match):
     with pytest.raises(ValueError, match=match):

@@ -97,6 +97,12 @@ def test_fit_then_evaluate(method, data, tmp_path):
         assert {(r["solver"], r["temperature"]) for r in rows} == {("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None)}
     else:
         assert {(r["solver"], r["temperature"]) for r in rows} == {("euler", None), ("ancestral", 0.5), ("sde", 0.5)}
+        # the planner takes a time grid per call: here the DDPM baseline's noise levels on the flow's path
+        grid_out = tmp_path / "grid"
+        gf("evaluate", "--task", "rl", "--ckpt", run, "--episodes", 1, "--max-episode-steps", 5, "--steps", 2,
+           "--guidance", 2, "--solver", "ancestral", "--time-grid", "snr-cosine:200", "--out", grid_out, "--no-progress", cwd=tmp_path)
+        (grid_row,) = json.loads((tmp_path / "grid.json").read_text())
+        assert grid_row["time_grid"] == "snr-cosine:200" and grid_row["nfe_per_plan"] == 2
     # --resume skips every cell already written
     gf(*args, "--resume", cwd=tmp_path)
     assert len(json.loads((tmp_path / "eval.json").read_text())) == len(rows)

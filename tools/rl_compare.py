@@ -4,6 +4,7 @@ same net, data and training steps, 3 training seeds each, every method with the 
 validation episodes, numbers reported on other (test) episodes.
 
     python tools/rl_compare.py validate --k 10,100    # w x temperature x sampler on validation episodes
+    python tools/rl_compare.py --methods flow validate --time-grid snr-cosine:200   # the same on another time grid
     python tools/rl_compare.py select                  # the best (w, T) per method, sampler and K (mean over seeds)
     python tools/rl_compare.py test --k 1,2,5,10,20,50,100   # the chosen settings on the test episodes
     python tools/rl_compare.py table                   # table, speedup at equal return, figure
@@ -18,7 +19,9 @@ trains them); the checkpoint of training step ``--step`` (default 16000). Episod
 
 Selection rule: for each method, sampler and K, the (w, T) with the highest validation return averaged over the
 training seeds (deterministic samplers have no T). A K that was not validated takes the setting of the nearest
-validated K (in log K). Reported: per method and K, the sampler and setting chosen on validation, and its test
+validated K (in log K). ``validate --time-grid G`` sweeps on grid ``G`` (:mod:`gf.time_grids`; ``snr-cosine:200`` is
+DDPM-v's own noise levels on the flow's path) into ``val_<G>/``, a side table: selection reads ``val/`` (the
+uniform grid, the paper's). Reported: per method and K, the sampler and setting chosen on validation, and its test
 return as mean +- standard error over the training seeds (each seed's return is its mean over the test episodes),
 with the plan time. The speedup at equal return is the smallest flow K whose mean test return reaches DDPM-v's best
 mean test return (over K), against that K of DDPM-v: the ratio of NFE per plan and of ms per plan.
@@ -66,13 +69,15 @@ def checkpoint(method: str, seed: int, step: int, runs: Path) -> Path:
 
 
 def gf_evaluate(ckpt: Path, out: Path, *, seed: int, episodes: int, replan: int, guidance, solvers, temperatures,
-                steps, dry: bool = False) -> None:
+                steps, time_grid: str | None = None, dry: bool = False) -> None:
     cmd = [sys.executable, "-m", "gf.cli", "evaluate", "--task", "rl", "--ckpt", str(ckpt), "--seed", str(seed),
            "--episodes", str(episodes), "--replan-every", str(replan), "--rtg", "0.8", "--noise-std", "1.0",
            "--guidance", ",".join(map(str, guidance)), "--solver", ",".join(solvers), "--steps",
            ",".join(map(str, steps)), "--out", str(out), "--resume", "--no-progress"]
     if temperatures and any(s in STOCHASTIC for s in solvers):
         cmd += ["--temperature", ",".join(map(str, temperatures))]
+    if time_grid is not None:
+        cmd += ["--time-grid", time_grid]
     print(" ".join(cmd), flush=True)
     if not dry:
         subprocess.run(cmd, check=True)
@@ -89,12 +94,14 @@ def table_path(out: Path, kind: str, method: str, seed: int, step: int) -> Path:
 # --- subcommands -------------------------------------------------------------------------------------------------
 
 def validate(args) -> None:
+    kind = "val" if args.time_grid == "uniform" else f"val_{args.time_grid.replace(':', '')}"
     for method, seed in itertools.product(args.methods, args.seeds):
         ckpt = checkpoint(method, seed, args.step, args.runs)
         for solver in METHODS[method][1]:
-            gf_evaluate(ckpt, table_path(args.out, "val", method, seed, args.step), seed=VAL_SEED,
+            gf_evaluate(ckpt, table_path(args.out, kind, method, seed, args.step), seed=VAL_SEED,
                         episodes=args.val_episodes, replan=args.replan_every, guidance=GUIDANCE, solvers=[solver],
-                        temperatures=TEMPERATURES if solver in STOCHASTIC else None, steps=args.k, dry=args.dry_run)
+                        temperatures=TEMPERATURES if solver in STOCHASTIC else None, steps=args.k,
+                        time_grid=None if args.time_grid == "uniform" else args.time_grid, dry=args.dry_run)
 
 
 def _setting(r: dict) -> tuple:
@@ -306,7 +313,8 @@ def walker(args) -> None:
                     steps=[k], dry=args.dry_run)
 
 
-def main(argv=None) -> None:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked: ``--k`` / ``--steps`` as int lists, ``--time-grid`` as its canonical label."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("command", choices=("validate", "select", "test", "table", "curves", "walker"))
     p.add_argument("--methods", nargs="+", default=["flow", "ddpm_v", "ddpm_eps"], choices=sorted(METHODS))
@@ -319,6 +327,9 @@ def main(argv=None) -> None:
     p.add_argument("--val-episodes", type=int, default=10)
     p.add_argument("--test-episodes", type=int, default=20)
     p.add_argument("--kind", default="test", help="test/table: the table family (test; test_replan1 ...)")
+    p.add_argument("--time-grid", default="uniform",
+                   help="validate: the samplers' time grid (gf.time_grids; default uniform, the paper's); another grid "
+                        "writes a side table val_<grid>/ that select does not read")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "d4rl")
     p.add_argument("--out", type=Path, default=ROOT / "results" / "rl" / "compare")
     p.add_argument("--dry-run", action="store_true", help="print the gf evaluate commands only")
@@ -326,6 +337,19 @@ def main(argv=None) -> None:
     args.k = [int(v) for v in str(args.k).replace(" ", ",").split(",") if v]
     args.steps = [int(v) for v in args.steps.split(",") if v]
     args.samplers = args.samplers.split(",") if args.samplers else None
+    from gf.time_grids import time_grid_label
+
+    try:
+        args.time_grid = time_grid_label(args.time_grid)
+    except ValueError as e:
+        p.error(f"--time-grid: {e}")
+    if args.time_grid != "uniform" and args.command != "validate":
+        p.error(f"--time-grid {args.time_grid} is for validate only (selection and test use the uniform grid)")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     {"validate": validate, "select": select, "test": test, "table": table, "curves": curves,
      "walker": walker}[args.command](args)
 

@@ -14,6 +14,7 @@
 # The controlled comparison (results/README.md "Flow vs DDPM, controlled"; tools/rl_compare.py):
 #   bash tools/rl_results.sh compare_train   # flow, DDPM-v, DDPM-eps (and the flow on DDPM-v's training side) x SEEDS, 16k steps
 #   bash tools/rl_results.sh compare         # validation sweep, selection, test episodes, table, speedup, figure
+#   bash tools/rl_results.sh compare_grid    # the flows' K = 10 validation sweep on DDPM-v's noise levels (snr-cosine:200)
 #   bash tools/rl_results.sh compare_curves  # return vs training step (2k, 4k, 8k, 16k) at each method's best sampler
 #   bash tools/rl_results.sh walker          # walker2d-medium: data, flow and DDPM-v (seed 0), the flow's K = 10 and DDPM-v's K = 100
 # EPISODES (default 20) episodes per cell; STEPS_REPLAN (default 4) replans every 4 env steps in the K ablation,
@@ -110,7 +111,7 @@ case "${1:-guidance}" in
     $PY tools/plot_plan.py --ckpt "$(run hopper_medium_flow)" --data data/d4rl/hopper-medium-s0.hdf5 \
       --rtg 0.8 --guidance 3.0 --out results/rl/hopper_plan.png
     ;;
-  compare_train)  # 16,000 steps each; checkpoints every 2,000 (the learning curves read them)
+  compare_train)  # 16,000 steps each; checkpoints every 2,000 (the learning curves read them; a rerun resumes)
     for s in ${SEEDS:-0 1 2}; do
       suf=$([ "$s" = 0 ] && echo "" || echo "_s$s")
       for m in ${METHODS:-flow diffusion_v diffusion flow_ddpmt}; do
@@ -120,6 +121,8 @@ case "${1:-guidance}" in
         cfg=$m
         # the flow on DDPM-v's training side: Decision Diffuser's 200 cosine noise levels and v-prediction's weighting
         [ "$m" = flow_ddpmt ] && { cfg=flow; extra=(--model.init_args.train_time knots:cosine:200 --model.init_args.loss_weighting v); }
+        # a run stopped part way (a session's end) goes on exactly from its last checkpoint (every 2,000 steps)
+        [ -f "$d/checkpoints/last.ckpt" ] && extra+=(--ckpt_path last)
         GF_NUM_THREADS=${GF_NUM_THREADS:-1} $GF fit -c configs/d4rl/hopper_medium_${cfg}_cpu.yaml --seed_everything "$s" \
           --trainer.default_root_dir "$d" --trainer.max_steps 16000 "${extra[@]}"
       done
@@ -134,6 +137,10 @@ case "${1:-guidance}" in
     # the headline cells again with replanning at every env step (the paper's loop)
     $C test --k 10,100 --replan-every 1 --kind test_replan1
     $C table --k 10,100 --replan-every 1 --kind test_replan1
+    ;;
+  compare_grid)  # the flows' samplers on the 200-step cosine DDPM's knots at equal SNR: DDPM-v's sampler, the flow's net
+    $PY tools/rl_compare.py --methods ${METHODS:-flow flow_ddpm_t} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000} \
+      validate --k "${K_VAL:-10}" --time-grid snr-cosine:200
     ;;
   compare_curves)
     C="$PY tools/rl_compare.py --methods flow ddpm_v --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
@@ -150,5 +157,5 @@ case "${1:-guidance}" in
     # the hopper comparison's chosen settings (results/rl/compare/selected.json), on walker2d's test episodes
     $PY tools/rl_compare.py walker
     ;;
-  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_curves|walker" >&2; exit 2 ;;
+  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_grid|compare_curves|walker" >&2; exit 2 ;;
 esac

@@ -84,7 +84,8 @@ def add_sampler_arguments(parser: argparse.ArgumentParser, guidance_default: Seq
                              "SiT's), sbdm (DDPM's reverse SDE), constant (default sigma)")
     parser.add_argument("--time-grid", type=str_list, default=None,
                         help="comma-separated time grids of fixed-step solvers and path samplers: uniform (the "
-                             "paper's) or sway:S (F5-TTS's sway sampling, -1 <= S <= 1; gf.time_grids); default: "
+                             "paper's), sway:S (F5-TTS's sway sampling, -1 <= S <= 1) or snr-cosine:T (a T-step cosine "
+                             "DDPM's knots at equal SNR on the model's path; gf.time_grids); default: "
                              "the checkpoint's sample_time_grid")
     parser.add_argument("--sde-norm", type=float, default=None, help="scale of the sde's diffusion coefficient (1)")
     parser.add_argument("--sde-last-step", choices=SDE_LAST_STEP_CHOICES, default=None,

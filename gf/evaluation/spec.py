@@ -6,7 +6,8 @@ network's ``precision``, the starting-noise std ``noise_std`` (the paper's nu), 
 samplers (:mod:`gf.stochastic`): ``temperature`` (injected-noise scale of ``ancestral``/``ddpm``/``sde``),
 ``clip_x1`` and ``ddim_eps`` (clipping of the predicted data and the DDIM convention), and the SDE's diffusion
 coefficient, its norm and its last step. Adaptive ODE methods read ``atol``/``rtol``; fixed-step solvers and the path
-samplers read ``time_grid`` (``uniform``, the paper's, or F5-TTS's ``sway:S``: :mod:`gf.time_grids`).
+samplers read ``time_grid`` (``uniform``, the paper's, F5-TTS's ``sway:S`` or a DDPM's knots ``snr-cosine:T``:
+:mod:`gf.time_grids`).
 
 It travels to :meth:`gf.module.GuidedFlowModule.sample` with each call (``module.sample(cond, spec=spec)``);
 nothing is set on a loaded module. A module's defaults -- its checkpoint's ``sample_*`` settings and, for a

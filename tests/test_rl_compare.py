@@ -1,0 +1,86 @@
+"""tools/rl_compare.py: the selection rule on validation rows, the speedup at equal return, and the commands it runs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+
+import rl_compare  # noqa: E402
+
+
+def _row(solver, k, w, temp, ret, seed=rl_compare.VAL_SEED, replan=4):
+    return {"solver": solver, "steps": k, "guidance": w, "temperature": temp, "normalized_return_mean": ret,
+            "seed": seed, "replan_every": replan}
+
+
+def _write(out, kind, method, seed, rows, step=16000):
+    path = rl_compare.table_path(out, kind, method, seed, step).with_suffix(".json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(rows))
+
+
+def _args(tmp_path, *argv):
+    return rl_compare.parse_args([*argv, "--out", str(tmp_path / "out"), "--runs", str(tmp_path / "runs")])
+
+
+def test_select_takes_the_best_mean_over_seeds_per_sampler_and_k(tmp_path):
+    out = tmp_path / "out"
+    # seed 0 prefers w = 1.5, seed 1 prefers w = 2; the mean over both prefers w = 2 (0.35 against 0.325)
+    _write(out, "val", "flow", 0, [_row("euler", 10, 1.5, None, 0.30), _row("euler", 10, 2.0, None, 0.28),
+                                   _row("ancestral", 10, 1.5, 0.25, 0.40), _row("ancestral", 10, 1.5, 0.5, 0.20),
+                                   _row("euler", 10, 2.0, None, 0.9, replan=1)])  # another replanning: not read
+    _write(out, "val", "flow", 1, [_row("euler", 10, 1.5, None, 0.35), _row("euler", 10, 2.0, None, 0.42),
+                                   _row("ancestral", 10, 1.5, 0.25, 0.30), _row("ancestral", 10, 1.5, 0.5, 0.60),
+                                   _row("sde", 10, 1.0, 0.25, 0.99)])  # only one seed has it: not a candidate
+    args = _args(tmp_path, "select", "--methods", "flow", "--seeds", "0", "1")
+    chosen = rl_compare.select(args)
+    assert chosen["flow|euler|10"]["guidance"] == 2.0
+    assert chosen["flow|euler|10"]["validation_return"] == pytest.approx(0.35)
+    assert chosen["flow|ancestral|10"]["temperature"] == 0.5  # (0.2 + 0.6) / 2 = 0.4 > (0.4 + 0.3) / 2
+    assert "flow|sde|10" not in chosen
+    assert chosen["flow|best|10"]["solver"] == "ancestral"
+    assert json.loads((out / "selected.json").read_text()) == chosen
+
+
+def test_speedup_is_the_smallest_flow_k_reaching_ddpm_v_best():
+    best = [{"method": "ddpm_v", "steps": k, "solver": "ddpm", "return_mean": r, "return_se": 0.01, "nfe_per_plan": k,
+             "ms_per_plan": 10.0 * k} for k, r in ((10, 0.30), (100, 0.45))]
+    best += [{"method": "flow", "steps": k, "solver": "ancestral", "return_mean": r, "return_se": 0.01,
+              "nfe_per_plan": k, "ms_per_plan": 5.0 * k} for k, r in ((2, 0.2), (5, 0.46), (10, 0.50))]
+    out = rl_compare.speedup(best)
+    assert out["flow_reaching_it"]["steps"] == 5
+    assert out["nfe_speedup"] == pytest.approx(20.0) and out["time_speedup"] == pytest.approx(40.0)
+    assert out["flow_best"]["steps"] == 10
+    lower = [dict(r, return_mean=0.1) if r["method"] == "flow" else r for r in best]
+    assert rl_compare.speedup(lower)["flow_reaching_it"] is None
+
+
+def test_validate_runs_gf_evaluate_per_sampler_and_another_grid_writes_a_side_table(tmp_path, capsys):
+    ckpts = tmp_path / "runs" / "hopper_medium_flow_cpu" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    (ckpts / "epoch=5-step=16000.ckpt").write_bytes(b"")
+    args = _args(tmp_path, "validate", "--methods", "flow", "--seeds", "0", "--k", "10", "--dry-run",
+                 "--time-grid", "snr-cosine")
+    rl_compare.validate(args)
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3  # euler, ancestral, sde
+    for line, solver in zip(lines, ("euler", "ancestral", "sde")):
+        assert f"--solver {solver} " in line and "--time-grid snr-cosine:200" in line and "--seed 1 " in line
+        assert str(tmp_path / "out" / "val_snr-cosine200" / "flow_s0_step16000") in line
+    assert "--temperature" not in lines[0] and "--temperature 0.25,0.5,1.0" in lines[1]
+    uniform = _args(tmp_path, "validate", "--methods", "flow", "--seeds", "0", "--k", "10", "--dry-run")
+    rl_compare.validate(uniform)
+    line = capsys.readouterr().out.splitlines()[0]
+    assert "--time-grid" not in line and str(tmp_path / "out" / "val" / "flow_s0_step16000") in line
+
+
+@pytest.mark.parametrize("argv, match", [(["select", "--time-grid", "sway"], "for validate only"),
+                                         (["validate", "--time-grid", "linear"], "--time-grid: time grid 'linear'")])
+def test_bad_grids_are_refused_with_the_option(argv, match):
+    run = subprocess.run([sys.executable, str(ROOT / "tools" / "rl_compare.py"), *argv], capture_output=True, text=True)
+    assert run.returncode == 2 and match in run.stderr
