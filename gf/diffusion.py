@@ -10,8 +10,10 @@ loss form. Both parametrise the same sampler; they differ in how a network error
 ``sigma/alpha`` times an eps error (about 150 at VP's ``t = 0``), at most once a v error.
 
 with ``t ~ U[0, 1]`` and, by default, the VP scheduler (:class:`gf.paths.VPScheduler`) in flow time
-(``t = 0`` noise, ``t = 1`` data). Guidance combines noise predictions with the same convention
-as the flows, ``eps~ = (1 - w) eps(x) + w eps(x | y)`` (``w = 1``: unguided).
+(``t = 0`` noise, ``t = 1`` data). v-prediction also runs on the flows' paths (FM-OT, FM-CS), whose ``alpha_0 = 0``
+leaves eps-prediction's ``x1_hat`` undefined at ``t = 0``: the same path and times as a flow, another output.
+Guidance combines noise predictions with the same convention as the flows, ``eps~ = (1 - w) eps(x) + w eps(x | y)``
+(``w = 1``: unguided).
 
 Samplers (``solver=``, the same for every Gaussian-path module, :mod:`gf.stochastic`), on a grid of ``K = steps``
 steps, one NFE each (uniform in ``t``; with a discrete-time schedule such as Decision Diffuser's 200-step cosine one,
@@ -107,15 +109,16 @@ class DiffusionModule(GuidedFlowModule):
             sample_precision=sample_precision,
             sample_temperature=temperature,
         )
-        alpha0 = float(self.scheduler(torch.tensor(0.0)).alpha_t)
-        if not alpha0 > 0:
-            raise ValueError(
-                f"DiffusionModule needs a scheduler with alpha_0 > 0 (e.g. gf.paths.VPScheduler); "
-                f"{type(self.scheduler).__name__} has alpha_0 = {alpha0}, so x1 = (x - sigma eps) / alpha is "
-                "undefined at t = 0"
-            )
         if prediction not in PREDICTIONS:
             raise ValueError(f"unknown prediction {prediction!r}; choose one of {PREDICTIONS}")
+        alpha0 = float(self.scheduler(torch.tensor(0.0)).alpha_t)
+        if not alpha0 > 0 and prediction == "epsilon":
+            raise ValueError(
+                f"DiffusionModule with prediction='epsilon' needs a scheduler with alpha_0 > 0 (e.g. "
+                f"gf.paths.VPScheduler); {type(self.scheduler).__name__} has alpha_0 = {alpha0}, so x1 = (x - sigma "
+                "eps) / alpha is undefined at t = 0 (prediction='v' is defined there)"
+            )
+        self._alpha0_zero = not alpha0 > 0  # v-prediction on FM-OT / FM-CS: the ODE velocity avoids dividing by alpha
         self.clip_x1, self.ode_t_max = clip_x1, float(ode_t_max)
         if ddim_eps is None:
             ddim_eps = "from_x1"
@@ -159,6 +162,12 @@ class DiffusionModule(GuidedFlowModule):
         return denoise
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
-        """Probability-flow velocity of the guided noise prediction (Lemma 1, linear in ``eps``)."""
+        """Probability-flow velocity of the guided noise prediction (Lemma 1, linear in ``eps``); on a path with
+        ``alpha_0 = 0`` (v-prediction only) ``d_alpha x1_hat + d_sigma eps_hat``, which is defined at ``t = 0``."""
+        t_ode = torch.clamp(torch.as_tensor(t), max=self.ode_t_max)
+        if self._alpha0_zero:
+            v = self.guided_prediction(t, x, cond, guidance)
+            c = self.path.coefficients(t_ode, x)
+            return c.d_alpha_t * self.path.v_to_x1(v, x, t) + c.d_sigma_t * self.path.v_to_epsilon(v, x, t)
         eps = self.guided_epsilon(t, x, cond, guidance)
-        return self.path.epsilon_to_velocity(eps, x, torch.clamp(torch.as_tensor(t), max=self.ode_t_max))
+        return self.path.epsilon_to_velocity(eps, x, t_ode)

@@ -39,6 +39,7 @@ __all__ = [
     "DiscreteScheduler",
     "CosineDiffusionScheduler",
     "LinearDiffusionScheduler",
+    "time_at_log_snr",
     "cosine_alpha_bars",
     "linear_alpha_bars",
     "PathSample",
@@ -144,6 +145,21 @@ class VPScheduler(Scheduler):
 
     def __repr__(self) -> str:
         return f"VPScheduler(beta_min={self.beta_min}, beta_max={self.beta_max})"
+
+
+def time_at_log_snr(scheduler: Scheduler, log_snr: Tensor, iters: int = 60) -> Tensor:
+    """The flow times ``t`` in ``[0, 1]`` where the path's ``log(alpha_t^2 / sigma_t^2)`` equals ``log_snr``, in float64
+    (bisection, ``iters`` halvings; the signal-to-noise ratio of a Gaussian path grows with ``t``). A level below the
+    path's SNR at ``t = 0`` gives 0, one above it at ``t = 1`` gives 1."""
+    lo = torch.zeros_like(log_snr, dtype=torch.float64)
+    hi = torch.ones_like(log_snr, dtype=torch.float64)
+    for _ in range(iters):
+        mid = (lo + hi) / 2
+        c = scheduler(mid)
+        value = 2 * (torch.log(c.alpha_t.clamp_min(1e-300)) - torch.log(c.sigma_t.clamp_min(1e-300)))
+        below = value < log_snr
+        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    return (lo + hi) / 2
 
 
 def cosine_alpha_bars(num_timesteps: int, s: float = 0.008, max_beta: float = 0.999) -> Tensor:

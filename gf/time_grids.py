@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from gf.paths import CosineDiffusionScheduler, Scheduler
+from gf.paths import CosineDiffusionScheduler, Scheduler, time_at_log_snr
 
 __all__ = ["TimeGrid", "WarpedGrid", "UniformGrid", "SwayGrid", "SNRMatchedGrid", "parse_time_grid",
            "time_grid_label"]
@@ -132,8 +132,9 @@ class SNRMatchedGrid(TimeGrid):
     def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
              scheduler: Scheduler | None = None) -> Tensor:
         """The knots of :meth:`gf.paths.DiscreteScheduler.grid` (``steps`` of ``T``), each at the time ``t`` of
-        ``scheduler`` whose ``alpha_t / sigma_t`` equals the knot's ``sqrt(alpha_bar / (1 - alpha_bar))`` (bisection
-        in float64: every Gaussian path's SNR increases with ``t``); ``t_0 = 0``, ``t_K = 1``."""
+        ``scheduler`` whose ``alpha_t / sigma_t`` equals the knot's ``sqrt(alpha_bar / (1 - alpha_bar))``
+        (:func:`gf.paths.time_at_log_snr`, the rule ``train_time="knots:cosine:T"`` places its knots by);
+        ``t_0 = 0``, ``t_K = 1``."""
         if scheduler is None:
             raise ValueError(f"time grid {self.label!r} is defined by the model path's signal-to-noise ratio: pass "
                              "the model's scheduler")
@@ -146,14 +147,8 @@ class SNRMatchedGrid(TimeGrid):
         reference = CosineDiffusionScheduler(self.num_timesteps)
         knots = reference.grid(steps, dtype=torch.float64)
         c = reference(knots[1:-1])
-        target = torch.log(c.alpha_t) - torch.log(c.sigma_t)
-        lo, hi = torch.zeros_like(target), torch.ones_like(target)
-        for _ in range(60):  # 2^-60: below float64's resolution of t
-            mid = 0.5 * (lo + hi)
-            m = scheduler(mid)
-            below = (torch.log(m.alpha_t) - torch.log(m.sigma_t)) < target
-            lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
-        t = torch.cat([torch.zeros(1, dtype=torch.float64), 0.5 * (lo + hi), torch.ones(1, dtype=torch.float64)])
+        inner = time_at_log_snr(scheduler, 2 * (torch.log(c.alpha_t) - torch.log(c.sigma_t)))
+        t = torch.cat([torch.zeros(1, dtype=torch.float64), inner, torch.ones(1, dtype=torch.float64)])
         if not bool((t[1:] > t[:-1]).all()):
             raise ValueError(f"time grid {self.label!r} with {steps} steps is not increasing on {scheduler!r}: its SNR "
                              "range does not hold the schedule's knots (give fewer steps or another grid)")

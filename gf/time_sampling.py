@@ -27,7 +27,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-from gf.paths import Scheduler, SchedulerOutput, cosine_alpha_bars
+from gf.paths import Scheduler, SchedulerOutput, cosine_alpha_bars, time_at_log_snr
 
 __all__ = ["TimeSampler", "UniformTime", "LogitNormalTime", "SNRKnotsTime", "parse_time_sampler", "LOSS_WEIGHTINGS",
            "loss_weight"]
@@ -75,26 +75,12 @@ class SNRKnotsTime(TimeSampler):
         self.num_timesteps = int(num_timesteps)
         ab = cosine_alpha_bars(self.num_timesteps)
         log_snr = torch.log(ab) - torch.log1p(-ab)  # per knot k = 0..T-1
-        self.times = _invert_log_snr(scheduler, log_snr)  # float64 flow times, one per knot
+        self.times = time_at_log_snr(scheduler, log_snr)  # float64 flow times, one per knot
         self.spec = f"knots:cosine:{self.num_timesteps}"
 
     def sample(self, n, device=None, dtype=torch.float32, generator=None):
         k = torch.randint(0, self.num_timesteps, (n,), device=device, generator=generator)
         return self.times.to(device=device)[k].to(dtype)
-
-
-def _invert_log_snr(scheduler: Scheduler, log_snr: Tensor, iters: int = 60) -> Tensor:
-    """The times ``t`` in (0, 1) where ``log(alpha_t^2 / sigma_t^2)`` equals ``log_snr`` (bisection; the SNR of a
-    Gaussian path grows with ``t``)."""
-    lo = torch.zeros_like(log_snr, dtype=torch.float64)
-    hi = torch.ones_like(log_snr, dtype=torch.float64)
-    for _ in range(iters):
-        mid = (lo + hi) / 2
-        c = scheduler(mid)
-        value = 2 * (torch.log(c.alpha_t.clamp_min(1e-300)) - torch.log(c.sigma_t.clamp_min(1e-300)))
-        below = value < log_snr
-        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
-    return (lo + hi) / 2
 
 
 def parse_time_sampler(spec: str, scheduler: Scheduler) -> TimeSampler:

@@ -47,6 +47,22 @@ def test_select_takes_the_best_mean_over_seeds_per_sampler_and_k(tmp_path):
     assert json.loads((out / "selected.json").read_text()) == chosen
 
 
+def test_valtable_has_a_row_per_sampler_and_temperature_with_the_best_w_in_bold(tmp_path):
+    out = tmp_path / "out"
+    rows = [dict(_row("euler", 10, w, None, r), normalized_return_se=0.01) for w, r in ((1.0, 0.2), (1.5, 0.3))]
+    rows += [dict(_row("ancestral", 10, 2.0, 0.5, 0.4), normalized_return_se=0.02)]
+    _write(out, "val_snr-cosine200", "flow", 0, rows)
+    table = rl_compare.valtable(_args(tmp_path, "valtable", "--methods", "flow", "--seeds", "0", "--k", "10",
+                                      "--time-grid", "snr-cosine:200"))
+    lines = table.splitlines()
+    assert lines[0].startswith("| method | sampler | T | w = 1 | w = 1.5 | w = 2 |")
+    assert lines[2] == ("| flow (FM-OT) | euler | - | 0.200 +- 0.010 | **0.300 +- 0.010** | (not run) | (not run) | "
+                        "(not run) |")
+    assert lines[3].startswith("| flow (FM-OT) | ancestral | 0.5 | (not run) | (not run) | **0.400 +- 0.020** |")
+    assert len(lines) == 4  # rows without any cell (ancestral T = 0.25, 1; sde) are left out
+    assert (out / "val_snr-cosine200_table_K10.md").read_text() == table
+
+
 def test_speedup_is_the_smallest_flow_k_reaching_ddpm_v_best():
     best = [{"method": "ddpm_v", "steps": k, "solver": "ddpm", "return_mean": r, "return_se": 0.01, "nfe_per_plan": k,
              "ms_per_plan": 10.0 * k} for k, r in ((10, 0.30), (100, 0.45))]
@@ -79,7 +95,7 @@ def test_validate_runs_gf_evaluate_per_sampler_and_another_grid_writes_a_side_ta
     assert "--time-grid" not in line and str(tmp_path / "out" / "val" / "flow_s0_step16000") in line
 
 
-@pytest.mark.parametrize("argv, match", [(["select", "--time-grid", "sway"], "for validate only"),
+@pytest.mark.parametrize("argv, match", [(["select", "--time-grid", "sway"], "for validate and valtable only"),
                                          (["validate", "--time-grid", "linear"], "--time-grid: time grid 'linear'")])
 def test_bad_grids_are_refused_with_the_option(argv, match):
     run = subprocess.run([sys.executable, str(ROOT / "tools" / "rl_compare.py"), *argv], capture_output=True, text=True)

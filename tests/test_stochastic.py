@@ -188,3 +188,22 @@ def test_stochastic_samples_depend_on_the_generator_and_temperature_zero_does_no
         cold = spec.replace(temperature=0.0)
         assert torch.equal(module.sample(x0=x0, spec=cold, generator=torch.Generator().manual_seed(0)),
                            module.sample(x0=x0, spec=cold, generator=torch.Generator().manual_seed(1)))
+
+
+@pytest.mark.parametrize("solver", ["euler", "midpoint", "ancestral", "ddim", "sde"])
+@pytest.mark.parametrize("sched", [CondOTScheduler(), CosineScheduler()], ids=["ot", "cs"])
+def test_v_prediction_on_a_path_with_alpha_0_zero_samples_as_the_flow(sched, solver):
+    """A DDPM's v-prediction on FM-OT / FM-CS (alpha_0 = 0, where eps-prediction is undefined): its exact v is the
+    exact velocity in another parametrisation, so every sampler, the ODE ones included, gives the flow's samples."""
+    mu, sigma = reference_gaussian(seed=11)
+    vnet = DiffusionModule(GaussianOracle(sched, mu, sigma, predict="v"), scheduler=sched, prediction="v",
+                           data_shape=[3], clip_x1=None).double()
+    flow = GuidedFlowModule(GaussianOracle(sched, mu, sigma), scheduler=sched, data_shape=[3]).double()
+    x0 = start_noise(sched, mu, sigma, 128, seed=12)
+    spec = SampleSpec(solver=solver, steps=8, guidance=0.0, temperature=0.5)
+    got = vnet.sample(x0=x0, spec=spec, generator=torch.Generator().manual_seed(13))
+    want = flow.sample(x0=x0, spec=spec, generator=torch.Generator().manual_seed(13))
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="prediction='v' is defined there"):
+        DiffusionModule(GaussianOracle(sched, mu, sigma, predict="epsilon"), scheduler=sched, data_shape=[3])

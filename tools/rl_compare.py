@@ -5,6 +5,7 @@ validation episodes, numbers reported on other (test) episodes.
 
     python tools/rl_compare.py validate --k 10,100    # w x temperature x sampler on validation episodes
     python tools/rl_compare.py --methods flow validate --time-grid snr-cosine:200   # the same on another time grid
+    python tools/rl_compare.py valtable --k 10         # the validation sweep as a markdown table (w across)
     python tools/rl_compare.py select                  # the best (w, T) per method, sampler and K (mean over seeds)
     python tools/rl_compare.py test --k 1,2,5,10,20,50,100   # the chosen settings on the test episodes
     python tools/rl_compare.py table                   # table, speedup at equal return, figure
@@ -46,9 +47,10 @@ METHODS = {
     "ddpm_v": ("hopper_medium_diffusion_v_cpu", ["ddim", "ddpm", "sde"]),
     "ddpm_eps": ("hopper_medium_diffusion_cpu", ["ddim", "ddpm", "sde"]),
     "flow_ddpm_t": ("hopper_medium_flow_ddpmt_cpu", ["euler", "ancestral", "sde"]),
+    "v_ot": ("hopper_medium_diffusion_v_ot_cpu", ["ddim", "ddpm", "sde"]),
 }
 LABELS = {"flow": "flow (FM-OT)", "ddpm_v": "DDPM-v", "ddpm_eps": "DDPM-eps",
-          "flow_ddpm_t": "flow, DDPM-v's training side"}
+          "flow_ddpm_t": "flow, DDPM-v's training side", "v_ot": "v-prediction on FM-OT"}
 GUIDANCE = [1.0, 1.5, 2.0, 2.5, 3.0]
 TEMPERATURES = [0.25, 0.5, 1.0]
 STOCHASTIC = ("ancestral", "ddpm", "sde")
@@ -94,7 +96,7 @@ def table_path(out: Path, kind: str, method: str, seed: int, step: int) -> Path:
 # --- subcommands -------------------------------------------------------------------------------------------------
 
 def validate(args) -> None:
-    kind = "val" if args.time_grid == "uniform" else f"val_{args.time_grid.replace(':', '')}"
+    kind = _val_kind(args.time_grid)
     for method, seed in itertools.product(args.methods, args.seeds):
         ckpt = checkpoint(method, seed, args.step, args.runs)
         for solver in METHODS[method][1]:
@@ -102,6 +104,50 @@ def validate(args) -> None:
                         episodes=args.val_episodes, replan=args.replan_every, guidance=GUIDANCE, solvers=[solver],
                         temperatures=TEMPERATURES if solver in STOCHASTIC else None, steps=args.k,
                         time_grid=None if args.time_grid == "uniform" else args.time_grid, dry=args.dry_run)
+
+
+def _val_kind(time_grid: str) -> str:
+    return "val" if time_grid == "uniform" else f"val_{time_grid.replace(':', '')}"
+
+
+def valtable(args) -> str:
+    """The validation sweep of ``--k``'s first K as a markdown table: a row per method, sampler and T, a column per
+    w; each cell the mean +- s.e. over the validation episodes (one seed) or the mean +- s.e. over training seeds
+    (several); the best w of each row in bold, ``(not run)`` where a cell is missing. Written to
+    ``{out}/{kind}_table_K{K}.md``."""
+    k = args.k[0]
+    kind = _val_kind(args.time_grid)
+    lines = ["| method | sampler | T | " + " | ".join(f"w = {w:g}" for w in GUIDANCE) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in GUIDANCE) + " |"]
+    for method in args.methods:
+        per_seed = [rows_of(table_path(args.out, kind, method, s, args.step).with_suffix(".json")) for s in args.seeds]
+        if not any(per_seed):
+            continue
+        for solver in METHODS[method][1]:
+            for temp in (TEMPERATURES if solver in STOCHASTIC else [None]):
+                cells = {}
+                for w in GUIDANCE:
+                    found = [r for rows in per_seed for r in rows
+                             if (r["solver"], r["steps"], r["guidance"], r.get("temperature"), r["replan_every"],
+                                 r["seed"]) == (solver, k, w, temp, args.replan_every, VAL_SEED)]
+                    if len(found) == len(args.seeds):
+                        values = [r["normalized_return_mean"] for r in found]
+                        m, se = (values[0], found[0]["normalized_return_se"]) if len(found) == 1 else mean_se(values)
+                        cells[w] = (m, se)
+                if not cells:
+                    continue
+                best = max(cells, key=lambda w: cells[w][0])
+                text = [("(not run)" if w not in cells else
+                         (f"**{cells[w][0]:.3f} +- {cells[w][1]:.3f}**" if w == best else
+                          f"{cells[w][0]:.3f} +- {cells[w][1]:.3f}")) for w in GUIDANCE]
+                lines.append(f"| {LABELS[method]} | {solver} | {'-' if temp is None else f'{temp:g}'} | "
+                             + " | ".join(text) + " |")
+    table_md = "\n".join(lines) + "\n"
+    path = args.out / f"{kind}_table_K{k}.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(table_md)
+    print(table_md + f"rl_compare valtable: {path}")
+    return table_md
 
 
 def _setting(r: dict) -> tuple:
@@ -316,7 +362,7 @@ def walker(args) -> None:
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line, checked: ``--k`` / ``--steps`` as int lists, ``--time-grid`` as its canonical label."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("command", choices=("validate", "select", "test", "table", "curves", "walker"))
+    p.add_argument("command", choices=("validate", "valtable", "select", "test", "table", "curves", "walker"))
     p.add_argument("--methods", nargs="+", default=["flow", "ddpm_v", "ddpm_eps"], choices=sorted(METHODS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--step", type=int, default=16000, help="training step of the checkpoints (default 16000)")
@@ -328,7 +374,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--test-episodes", type=int, default=20)
     p.add_argument("--kind", default="test", help="test/table: the table family (test; test_replan1 ...)")
     p.add_argument("--time-grid", default="uniform",
-                   help="validate: the samplers' time grid (gf.time_grids; default uniform, the paper's); another grid "
+                   help="validate, valtable: the samplers' time grid (gf.time_grids; default uniform, the paper's); another grid "
                         "writes a side table val_<grid>/ that select does not read")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "d4rl")
     p.add_argument("--out", type=Path, default=ROOT / "results" / "rl" / "compare")
@@ -343,14 +389,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.time_grid = time_grid_label(args.time_grid)
     except ValueError as e:
         p.error(f"--time-grid: {e}")
-    if args.time_grid != "uniform" and args.command != "validate":
-        p.error(f"--time-grid {args.time_grid} is for validate only (selection and test use the uniform grid)")
+    if args.time_grid != "uniform" and args.command not in ("validate", "valtable"):
+        p.error(f"--time-grid {args.time_grid} is for validate and valtable only (selection and test use the uniform "
+                "grid)")
     return args
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    {"validate": validate, "select": select, "test": test, "table": table, "curves": curves,
+    {"validate": validate, "valtable": valtable, "select": select, "test": test, "table": table, "curves": curves,
      "walker": walker}[args.command](args)
 
 

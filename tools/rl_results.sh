@@ -13,8 +13,10 @@
 #   bash tools/rl_results.sh rtgnoise    # flow on hopper-medium: target return 0.5 / 0.9 x w 1 / 2 x noise std 0.1 / 1
 # The controlled comparison (results/README.md "Flow vs DDPM, controlled"; tools/rl_compare.py):
 #   bash tools/rl_results.sh compare_train   # flow, DDPM-v, DDPM-eps (and the flow on DDPM-v's training side) x SEEDS, 16k steps
+#     (METHODS="diffusion_v_ot": v-prediction on the flow's FM-OT path and uniform t, the parametrisation alone)
 #   bash tools/rl_results.sh compare         # validation sweep, selection, test episodes, table, speedup, figure
 #   bash tools/rl_results.sh compare_grid    # the flows' K = 10 validation sweep on DDPM-v's noise levels (snr-cosine:200)
+#   bash tools/rl_results.sh compare_valtable  # the validation sweep as a markdown table (SEEDS=0: seed 0's episodes)
 #   bash tools/rl_results.sh compare_curves  # return vs training step (2k, 4k, 8k, 16k) at each method's best sampler
 #   bash tools/rl_results.sh walker          # walker2d-medium: data, flow and DDPM-v (seed 0), the flow's K = 10 and DDPM-v's K = 100
 # EPISODES (default 20) episodes per cell; STEPS_REPLAN (default 4) replans every 4 env steps in the K ablation,
@@ -121,6 +123,8 @@ case "${1:-guidance}" in
         cfg=$m
         # the flow on DDPM-v's training side: Decision Diffuser's 200 cosine noise levels and v-prediction's weighting
         [ "$m" = flow_ddpmt ] && { cfg=flow; extra=(--model.init_args.train_time knots:cosine:200 --model.init_args.loss_weighting v); }
+        # DDPM-v's parametrisation on the flow's side: v-prediction on the FM-OT path with t ~ U[0, 1]
+        [ "$m" = diffusion_v_ot ] && { cfg=diffusion_v; extra=(--model.init_args.scheduler '{"class_path": "gf.paths.CondOTScheduler"}'); }
         # a run stopped part way (a session's end) goes on exactly from its last checkpoint (every 2,000 steps)
         [ -f "$d/checkpoints/last.ckpt" ] && extra+=(--ckpt_path last)
         GF_NUM_THREADS=${GF_NUM_THREADS:-1} $GF fit -c configs/d4rl/hopper_medium_${cfg}_cpu.yaml --seed_everything "$s" \
@@ -139,8 +143,13 @@ case "${1:-guidance}" in
     $C table --k 10,100 --replan-every 1 --kind test_replan1
     ;;
   compare_grid)  # the flows' samplers on the 200-step cosine DDPM's knots at equal SNR: DDPM-v's sampler, the flow's net
-    $PY tools/rl_compare.py --methods ${METHODS:-flow flow_ddpm_t} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000} \
-      validate --k "${K_VAL:-10}" --time-grid snr-cosine:200
+    C="$PY tools/rl_compare.py --methods ${METHODS:-flow flow_ddpm_t} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
+    $C validate --k "${K_VAL:-10}" --time-grid snr-cosine:200
+    $C valtable --k "${K_VAL:-10}" --time-grid snr-cosine:200
+    ;;
+  compare_valtable)  # the validation sweep of every method as a markdown table (results/rl/compare/val_table_K10.md)
+    $PY tools/rl_compare.py --methods ${METHODS:-flow ddpm_v ddpm_eps flow_ddpm_t} --seeds ${SEEDS:-0 1 2} \
+      --step ${STEP:-16000} valtable --k "${K_VAL:-10}"
     ;;
   compare_curves)
     C="$PY tools/rl_compare.py --methods flow ddpm_v --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
@@ -157,5 +166,5 @@ case "${1:-guidance}" in
     # the hopper comparison's chosen settings (results/rl/compare/selected.json), on walker2d's test episodes
     $PY tools/rl_compare.py walker
     ;;
-  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_grid|compare_curves|walker" >&2; exit 2 ;;
+  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_grid|compare_valtable|compare_curves|walker" >&2; exit 2 ;;
 esac
