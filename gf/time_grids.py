@@ -125,8 +125,9 @@ class SNRMatchedGrid(TimeGrid):
     num_timesteps: int = 200
 
     def __post_init__(self) -> None:
-        if isinstance(self.num_timesteps, bool) or int(self.num_timesteps) != self.num_timesteps or self.num_timesteps < 1:
-            raise ValueError(f"snr-cosine:T needs an integer number of diffusion steps T >= 1, got {self.num_timesteps!r}")
+        n = self.num_timesteps
+        if isinstance(n, bool) or int(n) != n or n < 1:
+            raise ValueError(f"snr-cosine:T needs an integer number of diffusion steps T >= 1, got {n!r}")
         object.__setattr__(self, "num_timesteps", int(self.num_timesteps))
 
     def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
