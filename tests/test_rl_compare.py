@@ -63,6 +63,27 @@ def test_valtable_has_a_row_per_sampler_and_temperature_with_the_best_w_in_bold(
     assert (out / "val_snr-cosine200_table_K10.md").read_text() == table
 
 
+def test_rows_of_a_retrained_run_are_told_apart_by_their_weights(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    old = [dict(_row("euler", 10, 1.0, None, 0.9), weights_sha256="old")]
+    new = [dict(_row("euler", 10, w, None, r), weights_sha256="new") for w, r in ((1.0, 0.2), (1.5, 0.3))]
+    _write(out, "val", "flow", 0, old + new)
+    args = _args(tmp_path, "select", "--methods", "flow", "--seeds", "0")
+    # the checkpoint is not here: two checkpoints' rows cannot be told apart
+    with pytest.raises(SystemExit, match="rows of 2 checkpoints"):
+        rl_compare.select(args)
+    # it is here: its weights hash picks its rows (the old run's 0.9 is not its result)
+    ckpts = tmp_path / "runs" / "hopper_medium_flow_cpu" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    (ckpts / "epoch=5-step=16000.ckpt").write_bytes(b"")
+    monkeypatch.setattr(rl_compare, "weights_of", lambda ckpt: "new")
+    chosen = rl_compare.select(args)
+    assert chosen["flow|euler|10"]["guidance"] == 1.5 and chosen["flow|euler|10"]["validation_return"] == 0.3
+    # one checkpoint's rows and no checkpoint (committed results, runs/ not kept): those rows
+    _write(out, "val", "flow", 1, old)
+    assert rl_compare.run_rows(_args(tmp_path, "select", "--seeds", "1"), "val", "flow", 1) == old
+
+
 def test_speedup_is_the_smallest_flow_k_reaching_ddpm_v_best():
     best = [{"method": "ddpm_v", "steps": k, "solver": "ddpm", "return_mean": r, "return_se": 0.01, "nfe_per_plan": k,
              "ms_per_plan": 10.0 * k} for k, r in ((10, 0.30), (100, 0.45))]

@@ -16,7 +16,9 @@ Runs: ``runs/d4rl/{RUN}`` for training seed 0 and ``{RUN}_s{S}`` for seed ``S`` 
 trains them); the checkpoint of training step ``--step`` (default 16000). Episodes: validation episodes are
 ``gf evaluate --task rl --seed 1``, test episodes ``--seed 0`` (gf.seeds: disjoint starts). Replanning every
 ``--replan-every`` (default 4) env steps. Tables go to ``results/rl/compare/`` (``--out``); every
-``gf evaluate`` call is ``--resume``d, so an interrupted run goes on where it stopped.
+``gf evaluate`` call is ``--resume``d, so an interrupted run goes on where it stopped. A table may hold rows of an
+earlier checkpoint at the same path (a run re-trained elsewhere); ``select``, ``valtable`` and ``table`` read only the
+rows of the checkpoint that is there (:func:`run_rows`, by weights hash).
 
 Selection rule: for each method, sampler and K, the (w, T) with the highest validation return averaged over the
 training seeds (deterministic samplers have no T). A K that was not validated takes the setting of the nearest
@@ -89,6 +91,39 @@ def rows_of(path: Path) -> list[dict]:
     return json.loads(path.read_text()) if path.is_file() else []
 
 
+_WEIGHTS: dict[Path, str] = {}
+
+
+def weights_of(ckpt: Path) -> str:
+    """The ``weights_sha256`` that ``gf evaluate`` writes in the rows of ``ckpt``."""
+    if ckpt not in _WEIGHTS:
+        from gf.evaluation.provenance import provenance
+        from gf.sampling import load_module
+
+        _WEIGHTS[ckpt] = provenance(load_module(ckpt, device="cpu"), ckpt)["weights_sha256"]
+    return _WEIGHTS[ckpt]
+
+
+def run_rows(args, kind: str, method: str, seed: int) -> list[dict]:
+    """The rows of one run's table that belong to its checkpoint: a run re-trained at the same path (another machine,
+    another try) appends rows of other weights to the same table. With the checkpoint here, its weights hash picks
+    them; without it (committed rows, ``runs/`` not kept), the table must hold one checkpoint's rows."""
+    path = table_path(args.out, kind, method, seed, args.step).with_suffix(".json")
+    rows = rows_of(path)
+    if not rows:
+        return rows
+    hashes = {r.get("weights_sha256") for r in rows}
+    try:
+        ckpt = checkpoint(method, seed, args.step, args.runs)
+    except FileNotFoundError:
+        if len(hashes) > 1:
+            sys.exit(f"rl_compare: {path} holds rows of {len(hashes)} checkpoints and {method} seed {seed}'s "
+                     f"step-{args.step} checkpoint is not in {args.runs} to say which are its own")
+        return rows
+    sha = weights_of(ckpt)
+    return [r for r in rows if r.get("weights_sha256") == sha]
+
+
 def table_path(out: Path, kind: str, method: str, seed: int, step: int) -> Path:
     return out / kind / f"{method}_s{seed}_step{step}"
 
@@ -120,7 +155,7 @@ def valtable(args) -> str:
     lines = ["| method | sampler | T | " + " | ".join(f"w = {w:g}" for w in GUIDANCE) + " |",
              "| --- | --- | --- | " + " | ".join("---" for _ in GUIDANCE) + " |"]
     for method in args.methods:
-        per_seed = [rows_of(table_path(args.out, kind, method, s, args.step).with_suffix(".json")) for s in args.seeds]
+        per_seed = [run_rows(args, kind, method, s) for s in args.seeds]
         if not any(per_seed):
             continue
         for solver in METHODS[method][1]:
@@ -157,7 +192,7 @@ def _setting(r: dict) -> tuple:
 def select(args) -> dict:
     chosen = {}
     for method in args.methods:
-        per_seed = [rows_of(table_path(args.out, "val", method, s, args.step).with_suffix(".json")) for s in args.seeds]
+        per_seed = [run_rows(args, "val", method, s) for s in args.seeds]
         if not all(per_seed):
             print(f"rl_compare select: no validation rows of {method} for every seed; skipped", file=sys.stderr)
             continue
@@ -231,7 +266,7 @@ def table(args) -> list[dict]:
     chosen = json.loads((args.out / "selected.json").read_text())
     out_rows = []
     for method in args.methods:
-        tables = [rows_of(table_path(args.out, args.kind, method, s, args.step).with_suffix(".json")) for s in args.seeds]
+        tables = [run_rows(args, args.kind, method, s) for s in args.seeds]
         for solver in METHODS[method][1] + ["best"]:
             for k in args.k:
                 c = (_nearest(chosen, method, solver, k) if solver != "best" else
