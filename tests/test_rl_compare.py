@@ -55,12 +55,29 @@ def test_valtable_has_a_row_per_sampler_and_temperature_with_the_best_w_in_bold(
     table = rl_compare.valtable(_args(tmp_path, "valtable", "--methods", "flow", "--seeds", "0", "--k", "10",
                                       "--time-grid", "snr-cosine:200"))
     lines = table.splitlines()
-    assert lines[0].startswith("| method | sampler | T | w = 1 | w = 1.5 | w = 2 |")
-    assert lines[2] == ("| flow (FM-OT) | euler | - | 0.200 +- 0.010 | **0.300 +- 0.010** | (not run) | (not run) | "
+    assert lines[0].startswith("| method | seeds | sampler | T | w = 1 | w = 1.5 | w = 2 |")
+    assert lines[2] == ("| flow (FM-OT) | 0 | euler | - | 0.200 +- 0.010 | **0.300 +- 0.010** | (not run) | (not run) | "
                         "(not run) |")
-    assert lines[3].startswith("| flow (FM-OT) | ancestral | 0.5 | (not run) | (not run) | **0.400 +- 0.020** |")
+    assert lines[3].startswith("| flow (FM-OT) | 0 | ancestral | 0.5 | (not run) | (not run) | **0.400 +- 0.020** |")
     assert len(lines) == 4  # rows without any cell (ancestral T = 0.25, 1; sde) are left out
-    assert (out / "val_snr-cosine200_table_K10.md").read_text() == table
+    assert (out / "val_snr-cosine200_table_K10_seeds0.md").read_text() == table
+
+
+def test_valtable_gives_each_method_the_seeds_it_has_and_the_spread_across_them(tmp_path):
+    out = tmp_path / "out"
+    _write(out, "val", "flow", 0, [dict(_row("euler", 10, 1.0, None, 0.2), normalized_return_se=0.01),
+                                   dict(_row("euler", 10, 1.5, None, 0.5), normalized_return_se=0.01)])
+    _write(out, "val", "flow", 1, [dict(_row("euler", 10, 1.0, None, 0.4), normalized_return_se=0.01)])
+    _write(out, "val", "ddpm_v", 0, [dict(_row("ddim", 10, 1.0, None, 0.3), normalized_return_se=0.02)])
+    table = rl_compare.valtable(_args(tmp_path, "valtable", "--methods", "flow", "ddpm_v", "--seeds", "0", "1", "2",
+                                      "--k", "10"))
+    lines = table.splitlines()
+    # flow: seeds 0 and 1 (2 has no rows); w = 1 is their mean +- s.e. (0.3 +- 0.1), w = 1.5 lacks seed 1
+    assert lines[2] == ("| flow (FM-OT) | 0,1 | euler | - | **0.300 +- 0.100** | (not run) | (not run) | (not run) | "
+                        "(not run) |")
+    # DDPM-v: seed 0 only, so its cell is that seed's mean +- s.e. over episodes
+    assert lines[3].startswith("| DDPM-v | 0 | ddim | - | **0.300 +- 0.020** |")
+    assert (out / "val_table_K10_seeds012.md").read_text() == table
 
 
 def test_rows_of_a_retrained_run_are_told_apart_by_their_weights(tmp_path, monkeypatch):

@@ -147,25 +147,28 @@ def _val_kind(time_grid: str) -> str:
 
 def valtable(args) -> str:
     """The validation sweep of ``--k``'s first K as a markdown table: a row per method, sampler and T, a column per
-    w; each cell the mean +- s.e. over the validation episodes (one seed) or the mean +- s.e. over training seeds
-    (several); the best w of each row in bold, ``(not run)`` where a cell is missing. Written to
-    ``{out}/{kind}_table_K{K}.md``."""
+    w. Each method uses those of ``--seeds`` whose validation rows are there (named in its ``seeds`` column): a cell
+    is the mean +- s.e. over the validation episodes for one seed, the mean +- s.e. over those training seeds (each
+    seed's mean over its episodes) for several. The best w of each row in bold, ``(not run)`` where a cell is
+    missing for one of the row's seeds. Written to ``{out}/{kind}_table_K{K}_seeds{S}.md`` (``S``: the seeds asked
+    for, e.g. ``seeds012``), so tables of other seed sets do not overwrite each other."""
     k = args.k[0]
     kind = _val_kind(args.time_grid)
-    lines = ["| method | sampler | T | " + " | ".join(f"w = {w:g}" for w in GUIDANCE) + " |",
-             "| --- | --- | --- | " + " | ".join("---" for _ in GUIDANCE) + " |"]
+    lines = ["| method | seeds | sampler | T | " + " | ".join(f"w = {w:g}" for w in GUIDANCE) + " |",
+             "| --- | --- | --- | --- | " + " | ".join("---" for _ in GUIDANCE) + " |"]
     for method in args.methods:
-        per_seed = [run_rows(args, kind, method, s) for s in args.seeds]
-        if not any(per_seed):
+        per_seed = {s: rows for s in args.seeds if (rows := run_rows(args, kind, method, s))}
+        if not per_seed:
             continue
+        seeds = ",".join(map(str, per_seed))
         for solver in METHODS[method][1]:
             for temp in (TEMPERATURES if solver in STOCHASTIC else [None]):
                 cells = {}
                 for w in GUIDANCE:
-                    found = [r for rows in per_seed for r in rows
+                    found = [r for rows in per_seed.values() for r in rows
                              if (r["solver"], r["steps"], r["guidance"], r.get("temperature"), r["replan_every"],
                                  r["seed"]) == (solver, k, w, temp, args.replan_every, VAL_SEED)]
-                    if len(found) == len(args.seeds):
+                    if len(found) == len(per_seed):
                         values = [r["normalized_return_mean"] for r in found]
                         m, se = (values[0], found[0]["normalized_return_se"]) if len(found) == 1 else mean_se(values)
                         cells[w] = (m, se)
@@ -175,10 +178,10 @@ def valtable(args) -> str:
                 text = [("(not run)" if w not in cells else
                          (f"**{cells[w][0]:.3f} +- {cells[w][1]:.3f}**" if w == best else
                           f"{cells[w][0]:.3f} +- {cells[w][1]:.3f}")) for w in GUIDANCE]
-                lines.append(f"| {LABELS[method]} | {solver} | {'-' if temp is None else f'{temp:g}'} | "
+                lines.append(f"| {LABELS[method]} | {seeds} | {solver} | {'-' if temp is None else f'{temp:g}'} | "
                              + " | ".join(text) + " |")
     table_md = "\n".join(lines) + "\n"
-    path = args.out / f"{kind}_table_K{k}.md"
+    path = args.out / f"{kind}_table_K{k}_seeds{''.join(map(str, args.seeds))}.md"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(table_md)
     print(table_md + f"rl_compare valtable: {path}")

@@ -16,7 +16,7 @@
 #     (METHODS="diffusion_v_ot": v-prediction on the flow's FM-OT path and uniform t, the parametrisation alone)
 #   bash tools/rl_results.sh compare         # validation sweep, selection, test episodes, table, speedup, figure
 #   bash tools/rl_results.sh compare_grid    # the flows' K = 10 validation sweep on DDPM-v's noise levels (snr-cosine:200)
-#   bash tools/rl_results.sh compare_valtable  # the validation sweep as a markdown table (SEEDS=0: seed 0's episodes)
+#   bash tools/rl_results.sh compare_valtable  # the validation sweep as a markdown table (each method with those of SEEDS it has)
 #   bash tools/rl_results.sh compare_curves  # return vs training step (2k, 4k, 8k, 16k) at each method's best sampler
 #   bash tools/rl_results.sh walker          # walker2d-medium: data, flow and DDPM-v (seed 0), the flow's K = 10 and DDPM-v's K = 100
 # EPISODES (default 20) episodes per cell; STEPS_REPLAN (default 4) replans every 4 env steps in the K ablation,
@@ -147,8 +147,8 @@ case "${1:-guidance}" in
     $C validate --k "${K_VAL:-10}" --time-grid snr-cosine:200
     $C valtable --k "${K_VAL:-10}" --time-grid snr-cosine:200
     ;;
-  compare_valtable)  # the validation sweep of every method as a markdown table (results/rl/compare/val_table_K10.md)
-    $PY tools/rl_compare.py --methods ${METHODS:-flow ddpm_v ddpm_eps flow_ddpm_t} --seeds ${SEEDS:-0 1 2} \
+  compare_valtable)  # the validation sweep of every method as a markdown table (results/rl/compare/val_table_K10_seeds012.md)
+    $PY tools/rl_compare.py --methods ${METHODS:-flow ddpm_v ddpm_eps flow_ddpm_t v_ot} --seeds ${SEEDS:-0 1 2} \
       --step ${STEP:-16000} valtable --k "${K_VAL:-10}"
     ;;
   compare_curves)
