@@ -44,6 +44,9 @@ def test_select_takes_the_best_mean_over_seeds_per_sampler_and_k(tmp_path):
     assert chosen["flow|ancestral|10"]["temperature"] == 0.5  # (0.2 + 0.6) / 2 = 0.4 > (0.4 + 0.3) / 2
     assert "flow|sde|10" not in chosen
     assert chosen["flow|best|10"]["solver"] == "ancestral"
+    assert chosen["flow|euler|10"]["training_seeds"] == [0, 1]  # what the table's selected_on names
+    assert rl_compare._selected_on(chosen["flow|euler|10"]) == (
+        "validation episodes (episode seed 1) of training seeds 0,1, K=10")
     assert json.loads((out / "selected.json").read_text()) == chosen
 
 

@@ -166,8 +166,7 @@ def valtable(args) -> str:
                 cells = {}
                 for w in GUIDANCE:
                     found = [r for rows in per_seed.values() for r in rows
-                             if (r["solver"], r["steps"], r["guidance"], r.get("temperature"), r["replan_every"],
-                                 r["seed"]) == (solver, k, w, temp, args.replan_every, VAL_SEED)]
+                             if _cell(r) == ((solver, k, w, temp), args.replan_every, VAL_SEED)]
                     if len(found) == len(per_seed):
                         values = [r["normalized_return_mean"] for r in found]
                         m, se = (values[0], found[0]["normalized_return_se"]) if len(found) == 1 else mean_se(values)
@@ -192,6 +191,11 @@ def _setting(r: dict) -> tuple:
     return (r["solver"], r["steps"], r["guidance"], r.get("temperature"))
 
 
+def _cell(r: dict) -> tuple:
+    """A row's cell: its setting, its replanning interval and its episode seed (validation or test)."""
+    return _setting(r), r["replan_every"], r["seed"]
+
+
 def select(args) -> dict:
     chosen = {}
     for method in args.methods:
@@ -211,7 +215,8 @@ def select(args) -> dict:
                 best = max(cands, key=cands.get)
                 chosen[f"{method}|{solver}|{k}"] = {"method": method, "solver": solver, "steps": k,
                                                    "guidance": best[2], "temperature": best[3],
-                                                   "validation_return": cands[best], "candidates": len(cands)}
+                                                   "validation_return": cands[best], "candidates": len(cands),
+                                                   "training_seeds": list(args.seeds)}
         # the best sampler per K on validation
         for k in sorted({c["steps"] for c in chosen.values() if c["method"] == method}):
             mine = [c for c in chosen.values() if c["method"] == method and c["steps"] == k]
@@ -252,8 +257,7 @@ def test(args) -> None:
 
 def _test_cell(rows: list[dict], c: dict, k: int, replan: int) -> dict | None:
     for r in rows:
-        if (r["solver"], r["steps"], r["guidance"], r.get("temperature"), r["replan_every"], r["seed"]) == (
-                c["solver"], k, c["guidance"], c["temperature"], replan, TEST_SEED):
+        if _cell(r) == ((c["solver"], k, c["guidance"], c["temperature"]), replan, TEST_SEED):
             return r
     return None
 
@@ -290,8 +294,7 @@ def table(args) -> list[dict]:
                                  "ms_per_plan": sum(x["ms_per_plan"] for x in cells) / len(cells),
                                  "dataset_normalized_return": cells[0]["dataset_normalized_return"],
                                  "episodes": cells[0]["episodes"], "replan_every": args.replan_every,
-                                 "step": args.step, "selected_on": f"validation episodes (seed {VAL_SEED}), "
-                                 f"K={c['steps']}"})
+                                 "step": args.step, "selected_on": _selected_on(c)})
     if not out_rows:
         sys.exit("rl_compare table: no test rows yet (run: rl_compare.py test)")
     from gf.results import format_table, write_table
@@ -307,6 +310,14 @@ def table(args) -> list[dict]:
         print(json.dumps(speed, indent=1))
     plot(out_rows, args.out / f"return_vs_nfe_{args.kind}_step{args.step}.png")
     return out_rows
+
+
+def _selected_on(c: dict) -> str:
+    """Where a chosen setting comes from: the validation episode seed, the training seeds (selections made before
+    they were recorded say only the episodes) and the validated K."""
+    seeds = c.get("training_seeds")
+    of = f" of training seeds {','.join(map(str, seeds))}" if seeds else ""
+    return f"validation episodes (episode seed {VAL_SEED}){of}, K={c['steps']}"
 
 
 def speedup(best: list[dict]) -> dict | None:
