@@ -115,6 +115,26 @@ def test_speedup_is_the_smallest_flow_k_reaching_ddpm_v_best():
     assert out["flow_best"]["steps"] == 10
     lower = [dict(r, return_mean=0.1) if r["method"] == "flow" else r for r in best]
     assert rl_compare.speedup(lower)["flow_reaching_it"] is None
+    assert "against_ddpm_v_k100" not in out  # no per-sampler rows given
+
+
+def test_speedup_against_each_ddpm_v_sampler_at_k100():
+    """DDPM-v's best over K may sit below K = 100 (with another sampler): the K = 100 cell of every DDPM-v sampler gets
+    its own smallest flow K, from the table's per-sampler rows (not its 'best' rows)."""
+    flow = [{"method": "flow", "sampler": "best", "steps": k, "solver": "ancestral", "return_mean": r,
+             "return_se": 0.01, "nfe_per_plan": k, "ms_per_plan": 5.0 * k} for k, r in ((2, 0.25), (5, 0.31))]
+    ddpm_v = [{"method": "ddpm_v", "sampler": s, "steps": k, "solver": s if s != "best" else "sde", "return_mean": r,
+               "return_se": 0.05, "nfe_per_plan": k, "ms_per_plan": 10.0 * k}
+              for s, k, r in (("sde", 10, 0.29), ("best", 10, 0.29), ("ddpm", 100, 0.24), ("sde", 100, 0.35))]
+    rows = flow + ddpm_v
+    out = rl_compare.speedup([r for r in rows if r["sampler"] == "best"], rows)
+    assert out["ddpm_v_best"]["steps"] == 10 and out["flow_reaching_it"]["steps"] == 5
+    assert out["nfe_speedup"] == pytest.approx(2.0)
+    k100 = out["against_ddpm_v_k100"]
+    assert sorted(k100) == ["ddpm", "sde"]
+    assert k100["ddpm"]["flow_reaching_it"]["steps"] == 2 and k100["ddpm"]["nfe_speedup"] == pytest.approx(50.0)
+    assert k100["ddpm"]["time_speedup"] == pytest.approx(100.0)
+    assert k100["sde"]["flow_reaching_it"] is None and k100["sde"]["ddpm_v"]["return_mean"] == 0.35
 
 
 def test_validate_runs_gf_evaluate_per_sampler_and_another_grid_writes_a_side_table(tmp_path, capsys):

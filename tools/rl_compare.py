@@ -27,7 +27,8 @@ DDPM-v's own noise levels on the flow's path) into ``val_<G>/``, a side table: s
 uniform grid, the paper's). Reported: per method and K, the sampler and setting chosen on validation, and its test
 return as mean +- standard error over the training seeds (each seed's return is its mean over the test episodes),
 with the plan time. The speedup at equal return is the smallest flow K whose mean test return reaches DDPM-v's best
-mean test return (over K), against that K of DDPM-v: the ratio of NFE per plan and of ms per plan.
+mean test return (over K), against that K of DDPM-v: the ratio of NFE per plan and of ms per plan; and the same
+against the K = 100 cell of each DDPM-v sampler (Decision Diffuser's step count), whichever K is DDPM-v's best.
 """
 
 from __future__ import annotations
@@ -304,7 +305,7 @@ def table(args) -> list[dict]:
     best = [r for r in out_rows if r["sampler"] == "best"]
     print(format_table(out_rows, ["label", "sampler", "solver", "steps", "guidance", "temperature", "return_mean",
                                   "return_se", "ms_per_plan"]))
-    speed = speedup(best)
+    speed = speedup(best, out_rows)
     if speed:
         (args.out / f"speedup_{args.kind}_step{args.step}.json").write_text(json.dumps(speed, indent=1) + "\n")
         print(json.dumps(speed, indent=1))
@@ -320,26 +321,35 @@ def _selected_on(c: dict) -> str:
     return f"validation episodes (episode seed {VAL_SEED}){of}, K={c['steps']}"
 
 
-def speedup(best: list[dict]) -> dict | None:
-    """The smallest flow K reaching DDPM-v's best mean return, against DDPM-v's K (NFE and time ratios)."""
+_SPEED_FIELDS = ("steps", "solver", "return_mean", "return_se", "nfe_per_plan", "ms_per_plan")
+
+
+def _reaching(flow: list[dict], target: dict) -> dict:
+    """The flow's fewest-NFE row whose mean return reaches ``target``'s, and the NFE and time ratios against it."""
+    reach = next((r for r in flow if r["return_mean"] >= target["return_mean"]), None)
+    if reach is None:
+        return {"flow_reaching_it": None, "note": "no flow K reaches this mean return"}
+    return {"flow_reaching_it": {k: reach[k] for k in _SPEED_FIELDS},
+            "nfe_speedup": target["nfe_per_plan"] / reach["nfe_per_plan"],
+            "time_speedup": target["ms_per_plan"] / reach["ms_per_plan"]}
+
+
+def speedup(best: list[dict], rows: list[dict] = ()) -> dict | None:
+    """The smallest flow K reaching DDPM-v's best mean return (over K, with the sampler chosen on validation), against
+    DDPM-v's K (NFE and time ratios); and, for each DDPM-v sampler of ``rows`` with a K = 100 row (Decision
+    Diffuser's step count), the smallest flow K reaching that row."""
     diff = [r for r in best if r["method"] == "ddpm_v"]
     flow = sorted((r for r in best if r["method"] == "flow"), key=lambda r: r["nfe_per_plan"])
     if not diff or not flow:
         return None
     target = max(diff, key=lambda r: r["return_mean"])
-    reach = next((r for r in flow if r["return_mean"] >= target["return_mean"]), None)
-    out = {"ddpm_v_best": {k: target[k] for k in ("steps", "solver", "return_mean", "return_se", "nfe_per_plan",
-                                                   "ms_per_plan")},
-           "flow_best": {k: max(flow, key=lambda r: r["return_mean"])[k] for k in ("steps", "solver", "return_mean",
-                                                                                  "return_se")}}
-    if reach is None:
-        out["flow_reaching_it"] = None
-        out["note"] = "no flow K reaches DDPM-v's best mean return"
-    else:
-        out["flow_reaching_it"] = {k: reach[k] for k in ("steps", "solver", "return_mean", "return_se", "nfe_per_plan",
-                                                         "ms_per_plan")}
-        out["nfe_speedup"] = target["nfe_per_plan"] / reach["nfe_per_plan"]
-        out["time_speedup"] = target["ms_per_plan"] / reach["ms_per_plan"]
+    out = {"ddpm_v_best": {k: target[k] for k in _SPEED_FIELDS},
+           "flow_best": {k: max(flow, key=lambda r: r["return_mean"])[k] for k in _SPEED_FIELDS[:4]}}
+    out.update(_reaching(flow, target))
+    k100 = {r["solver"]: {"ddpm_v": {k: r[k] for k in _SPEED_FIELDS}, **_reaching(flow, r)} for r in rows
+            if r["method"] == "ddpm_v" and r["sampler"] != "best" and r["steps"] == 100}
+    if k100:
+        out["against_ddpm_v_k100"] = k100
     return out
 
 
