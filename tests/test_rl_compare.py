@@ -105,17 +105,17 @@ def test_rows_of_a_retrained_run_are_told_apart_by_their_weights(tmp_path, monke
 
 
 def test_speedup_is_the_smallest_flow_k_reaching_ddpm_v_best():
-    best = [{"method": "ddpm_v", "steps": k, "solver": "ddpm", "return_mean": r, "return_se": 0.01, "nfe_per_plan": k,
-             "ms_per_plan": 10.0 * k} for k, r in ((10, 0.30), (100, 0.45))]
-    best += [{"method": "flow", "steps": k, "solver": "ancestral", "return_mean": r, "return_se": 0.01,
-              "nfe_per_plan": k, "ms_per_plan": 5.0 * k} for k, r in ((2, 0.2), (5, 0.46), (10, 0.50))]
+    best = [{"method": "ddpm_v", "sampler": "best", "steps": k, "solver": "ddpm", "return_mean": r, "return_se": 0.01,
+             "nfe_per_plan": k, "ms_per_plan": 10.0 * k} for k, r in ((10, 0.30), (100, 0.45))]
+    best += [{"method": "flow", "sampler": "best", "steps": k, "solver": "ancestral", "return_mean": r,
+              "return_se": 0.01, "nfe_per_plan": k, "ms_per_plan": 5.0 * k} for k, r in ((2, 0.2), (5, 0.46), (10, 0.50))]
     out = rl_compare.speedup(best)
     assert out["flow_reaching_it"]["steps"] == 5
     assert out["nfe_speedup"] == pytest.approx(20.0) and out["time_speedup"] == pytest.approx(40.0)
     assert out["flow_best"]["steps"] == 10
     lower = [dict(r, return_mean=0.1) if r["method"] == "flow" else r for r in best]
     assert rl_compare.speedup(lower)["flow_reaching_it"] is None
-    assert "against_ddpm_v_k100" not in out  # no per-sampler rows given
+    assert "against_ddpm_v_k100" not in out  # only 'best' rows: no per-sampler K = 100 row
 
 
 def test_speedup_against_each_ddpm_v_sampler_at_k100():
@@ -127,7 +127,7 @@ def test_speedup_against_each_ddpm_v_sampler_at_k100():
                "return_se": 0.05, "nfe_per_plan": k, "ms_per_plan": 10.0 * k}
               for s, k, r in (("sde", 10, 0.29), ("best", 10, 0.29), ("ddpm", 100, 0.24), ("sde", 100, 0.35))]
     rows = flow + ddpm_v
-    out = rl_compare.speedup([r for r in rows if r["sampler"] == "best"], rows)
+    out = rl_compare.speedup(rows)
     assert out["ddpm_v_best"]["steps"] == 10 and out["flow_reaching_it"]["steps"] == 5
     assert out["nfe_speedup"] == pytest.approx(2.0)
     k100 = out["against_ddpm_v_k100"]
@@ -135,6 +135,29 @@ def test_speedup_against_each_ddpm_v_sampler_at_k100():
     assert k100["ddpm"]["flow_reaching_it"]["steps"] == 2 and k100["ddpm"]["nfe_speedup"] == pytest.approx(50.0)
     assert k100["ddpm"]["time_speedup"] == pytest.approx(100.0)
     assert k100["sde"]["flow_reaching_it"] is None and k100["sde"]["ddpm_v"]["return_mean"] == 0.35
+
+
+def test_test_samplers_best_runs_the_sampler_chosen_on_validation_once(tmp_path, capsys):
+    """``--samplers best,ddpm`` where validation chose ddpm: one gf evaluate per K, with the chosen (w, T); K = 100 takes
+    the setting of the nearest validated K (10)."""
+    out = tmp_path / "out"
+    out.mkdir()
+    chosen = {"ddpm_v|ddpm|10": {"method": "ddpm_v", "solver": "ddpm", "steps": 10, "guidance": 1.5,
+                                 "temperature": 0.25, "validation_return": 0.3},
+              "ddpm_v|sde|10": {"method": "ddpm_v", "solver": "sde", "steps": 10, "guidance": 2.0,
+                                "temperature": 0.5, "validation_return": 0.2}}
+    chosen["ddpm_v|best|10"] = {**chosen["ddpm_v|ddpm|10"], "sampler_choice": "best on validation"}
+    (out / "selected.json").write_text(json.dumps(chosen))
+    ckpts = tmp_path / "runs" / "hopper_medium_diffusion_v_cpu" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    (ckpts / "epoch=5-step=16000.ckpt").write_bytes(b"")
+    rl_compare.test(_args(tmp_path, "test", "--methods", "ddpm_v", "--seeds", "0", "--k", "10,100", "--samplers",
+                          "best,ddpm", "--dry-run"))
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2
+    for line, k in zip(lines, (10, 100)):
+        assert "--solver ddpm " in line and f"--steps {k} " in line and "--guidance 1.5 " in line
+        assert "--temperature 0.25" in line and "--seed 0 " in line
 
 
 def test_validate_runs_gf_evaluate_per_sampler_and_another_grid_writes_a_side_table(tmp_path, capsys):

@@ -235,7 +235,13 @@ def select(args) -> dict:
 
 
 def _nearest(chosen: dict, method: str, solver: str, k: int) -> dict | None:
-    cands = [c for c in chosen.values() if c["method"] == method and c["solver"] == solver and "sampler_choice" not in c]
+    """The setting chosen for ``method``'s ``solver`` at the validated K nearest ``k`` (in log K); ``solver="best"``:
+    the sampler chosen on validation there, with its setting."""
+    if solver == "best":
+        cands = [c for c in chosen.values() if c["method"] == method and c.get("sampler_choice")]
+    else:
+        cands = [c for c in chosen.values() if c["method"] == method and c["solver"] == solver
+                 and "sampler_choice" not in c]
     if not cands:
         return None
     return min(cands, key=lambda c: abs(math.log(c["steps"]) - math.log(k)))
@@ -245,15 +251,17 @@ def test(args) -> None:
     chosen = json.loads((args.out / "selected.json").read_text())
     for method, seed in itertools.product(args.methods, args.seeds):
         ckpt = checkpoint(method, seed, args.step, args.runs)
+        done = set()
         for solver in args.samplers or METHODS[method][1]:
             for k in args.k:
                 c = _nearest(chosen, method, solver, k)
-                if c is None:
+                if c is None or (c["solver"], k) in done:  # "best" may name a sampler also asked for by name
                     continue
+                done.add((c["solver"], k))
                 temps = [c["temperature"]] if c["temperature"] is not None else None
                 gf_evaluate(ckpt, table_path(args.out, args.kind, method, seed, args.step), seed=TEST_SEED,
                             episodes=args.test_episodes, replan=args.replan_every, guidance=[c["guidance"]],
-                            solvers=[solver], temperatures=temps, steps=[k], dry=args.dry_run)
+                            solvers=[c["solver"]], temperatures=temps, steps=[k], dry=args.dry_run)
 
 
 def _test_cell(rows: list[dict], c: dict, k: int, replan: int) -> dict | None:
@@ -277,9 +285,7 @@ def table(args) -> list[dict]:
         tables = [run_rows(args, args.kind, method, s) for s in args.seeds]
         for solver in METHODS[method][1] + ["best"]:
             for k in args.k:
-                c = (_nearest(chosen, method, solver, k) if solver != "best" else
-                     min((v for v in chosen.values() if v["method"] == method and v.get("sampler_choice")),
-                         key=lambda v: abs(math.log(v["steps"]) - math.log(k)), default=None))
+                c = _nearest(chosen, method, solver, k)
                 if c is None:
                     continue
                 cells = [_test_cell(t, c, k, args.replan_every) for t in tables]
@@ -302,10 +308,9 @@ def table(args) -> list[dict]:
 
     prefix = args.out / f"table_{args.kind}_step{args.step}"
     write_table(out_rows, prefix)
-    best = [r for r in out_rows if r["sampler"] == "best"]
     print(format_table(out_rows, ["label", "sampler", "solver", "steps", "guidance", "temperature", "return_mean",
                                   "return_se", "ms_per_plan"]))
-    speed = speedup(best, out_rows)
+    speed = speedup(out_rows)
     if speed:
         (args.out / f"speedup_{args.kind}_step{args.step}.json").write_text(json.dumps(speed, indent=1) + "\n")
         print(json.dumps(speed, indent=1))
@@ -334,10 +339,11 @@ def _reaching(flow: list[dict], target: dict) -> dict:
             "time_speedup": target["ms_per_plan"] / reach["ms_per_plan"]}
 
 
-def speedup(best: list[dict], rows: list[dict] = ()) -> dict | None:
-    """The smallest flow K reaching DDPM-v's best mean return (over K, with the sampler chosen on validation), against
-    DDPM-v's K (NFE and time ratios); and, for each DDPM-v sampler of ``rows`` with a K = 100 row (Decision
-    Diffuser's step count), the smallest flow K reaching that row."""
+def speedup(rows: list[dict]) -> dict | None:
+    """From the table's rows: the smallest flow K reaching DDPM-v's best mean return (over K, with the sampler chosen
+    on validation: the ``best`` rows), against DDPM-v's K (NFE and time ratios); and, for each DDPM-v sampler with a
+    K = 100 row (Decision Diffuser's step count), the smallest flow K reaching that row."""
+    best = [r for r in rows if r["sampler"] == "best"]
     diff = [r for r in best if r["method"] == "ddpm_v"]
     flow = sorted((r for r in best if r["method"] == "flow"), key=lambda r: r["nfe_per_plan"])
     if not diff or not flow:
@@ -387,8 +393,7 @@ def curves(args) -> None:
     chosen = json.loads((args.out / "selected.json").read_text())
     for method, seed in itertools.product(args.methods, args.seeds):
         k = args.k[0] if method.startswith("flow") else args.k[-1]
-        c = min((v for v in chosen.values() if v["method"] == method and v.get("sampler_choice")),
-                key=lambda v: abs(math.log(v["steps"]) - math.log(k)), default=None)
+        c = _nearest(chosen, method, "best", k)
         if c is None:
             continue
         for step in args.steps:
@@ -404,8 +409,7 @@ def walker(args) -> None:
     setting chosen on hopper's validation episodes (no walker2d-specific tuning), on walker2d's test episodes."""
     chosen = json.loads((args.out / "selected.json").read_text())
     for method, run, k in (("flow", "walker2d_medium_flow_cpu", 10), ("ddpm_v", "walker2d_medium_diffusion_v_cpu", 100)):
-        c = min((v for v in chosen.values() if v["method"] == method and v.get("sampler_choice")),
-                key=lambda v: abs(math.log(v["steps"]) - math.log(k)), default=None)
+        c = _nearest(chosen, method, "best", k)
         if c is None:
             sys.exit(f"rl_compare walker: no selection for {method} (run select first)")
         folder = args.runs / run / "checkpoints"
@@ -427,7 +431,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--step", type=int, default=16000, help="training step of the checkpoints (default 16000)")
     p.add_argument("--steps", default="2000,4000,8000,16000", help="curves: training steps")
     p.add_argument("--k", default="10", help="comma-separated sampling steps K")
-    p.add_argument("--samplers", default=None, help="test: comma-separated samplers (default: the method's)")
+    p.add_argument("--samplers", default=None,
+                   help="test: comma-separated samplers (default: the method's); best: the one chosen on validation")
     p.add_argument("--replan-every", type=int, default=4)
     p.add_argument("--val-episodes", type=int, default=10)
     p.add_argument("--test-episodes", type=int, default=20)

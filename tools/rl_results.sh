@@ -134,19 +134,18 @@ case "${1:-guidance}" in
     ;;
   compare)  # the committed table: K = 10 validation sweep, selection on the seeds' mean, test episodes, table, figure
     C="$PY tools/rl_compare.py --methods ${METHODS:-flow ddpm_v} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
+    T="$PY tools/rl_compare.py test --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
     $C validate --k "${K_VAL:-10}"
     $C select
     $C test --k 10   # every sampler at K = 10
-    # the K sweep with the samplers chosen on validation (results/rl/compare/selected.json: the flow's ancestral;
-    # DDPM-v's sde, and its ddpm, Decision Diffuser's sampler), each K at the (w, T) chosen at K = 10
-    $PY tools/rl_compare.py test --methods flow --seeds ${SEEDS:-0 1 2} --k 1,2,5,20,50,100 --samplers ancestral
-    $PY tools/rl_compare.py test --methods ddpm_v --seeds ${SEEDS:-0 1 2} --k 1,2,5,20,50,100 --samplers ddpm,sde
+    # the K sweep with the sampler chosen on validation (best), and DDPM-v's ddpm, Decision Diffuser's sampler; each
+    # K at the (w, T) chosen at K = 10
+    $T --methods flow --k 1,2,5,20,50,100 --samplers best
+    $T --methods ddpm_v --k 1,2,5,20,50,100 --samplers best,ddpm
     $C table --k 1,2,5,10,20,50,100
     # the headline cells again with replanning at every env step (the paper's loop)
-    $PY tools/rl_compare.py test --methods flow --seeds ${SEEDS:-0 1 2} --k 10 --samplers ancestral --replan-every 1 \
-      --kind test_replan1
-    $PY tools/rl_compare.py test --methods ddpm_v --seeds ${SEEDS:-0 1 2} --k 100 --samplers ddpm --replan-every 1 \
-      --kind test_replan1
+    $T --methods flow --k 10 --samplers best --replan-every 1 --kind test_replan1
+    $T --methods ddpm_v --k 100 --samplers ddpm --replan-every 1 --kind test_replan1
     $C table --k 10,100 --replan-every 1 --kind test_replan1
     ;;
   compare_grid)  # the flows' samplers on the 200-step cosine DDPM's knots at equal SNR: DDPM-v's sampler, the flow's net
