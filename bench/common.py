@@ -150,7 +150,7 @@ def machine(threads: int | None = None, device: str | torch.device = "cpu") -> d
 
 def write_results(rows: list[dict], prefix: str | Path, meta: dict[str, Any], columns=None, floatfmt=".3f") -> str:
     """Print the table, write ``{prefix}.csv/.json`` (rows) and ``{prefix}_machine.json``; returns the table."""
-    from gf.results import format_table, write_table
+    from gf.evaluation.table import format_table, write_table
 
     table = format_table(rows, columns, floatfmt=floatfmt)
     print(table)

@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 from datamodules.images import MNISTDataModule  # noqa: E402
 from gf.nets import ADMUNet  # noqa: E402
-from gf.results import format_table, write_table  # noqa: E402
-from gf.sampling import load_module, sample_sweep  # noqa: E402
+from gf.evaluation.table import format_table, write_table  # noqa: E402
+from gf.evaluation.sweep import load_module, sample_sweep  # noqa: E402
 from tasks.image.metrics import ClassifierFeatures, class_agreement, frechet_distance, reference_stats  # noqa: E402
 
 
@@ -131,7 +131,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--classifier", default=str(ROOT / "results/classifiers/mnist5k_cnn.pt"))
     p.add_argument("--ref-num", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=str(ROOT / "results/diffusers_crosscheck"))
+    p.add_argument("--out", default=str(ROOT / "results/image/diffusers_crosscheck"))
     p.add_argument("--no-train", action="store_true",
                    help="skip the diffusers-trained net; only score --gf-ckpt under gf's and diffusers' DDIM")
     args = p.parse_args(argv)
@@ -161,11 +161,12 @@ def main(argv=None) -> list[dict]:
         module = load_module(args.gf_ckpt, device="cpu")
         # like for like with diffusers' DDIMScheduler(clip_sample=True), which keeps the net's eps after clipping
         # (gf's default is ADM's from_x1: README "DDIM's clipping convention"); --gf-ddim-eps from_x1 for gf's own
-        module.ddim_eps = args.gf_ddim_eps
-        res = sample_sweep(module, ws, labels, steps=args.sample_steps, solver="ddim", seed=args.seed, batch_size=250)
+        spec = module.default_spec().replace(ddim_eps=args.gf_ddim_eps)  # the checkpoint's clip_x1
+        res = sample_sweep(module, ws, labels, steps=args.sample_steps, solver="ddim", seed=args.seed, batch_size=250,
+                           spec=spec)
         for i, w in enumerate(ws):
             rows.append({"impl": f"gf DiffusionModule ({Path(args.gf_ckpt).name})", "guidance": w, **common,
-                         "ddim_eps": module.ddim_eps, "clip_x1": module.clip_x1,
+                         "ddim_eps": spec.ddim_eps, "clip_x1": spec.clip_x1,
                          **score(res.samples[i], labels, ext, ref, args.classifier)})
             print(format_table(rows[-1:]), flush=True)
         # the same gf-trained net under diffusers' DDIM: separates the sampler from the training

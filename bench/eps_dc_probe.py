@@ -19,8 +19,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gf.results import format_table, write_table  # noqa: E402
-from gf.sampling import load_module  # noqa: E402
+from gf.evaluation.table import format_table, write_table  # noqa: E402
+from gf.evaluation.sweep import load_module  # noqa: E402
 
 
 @torch.no_grad()
@@ -48,7 +48,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--ckpt", required=True, help="DiffusionModule checkpoint(s), comma-separated")
     p.add_argument("--num", type=int, default=256, help="validation digits")
     p.add_argument("--times", default="0,0.05,0.1,0.3,0.5")
-    p.add_argument("--out", default=str(ROOT / "results/eps_dc_probe"))
+    p.add_argument("--out", default=str(ROOT / "results/image/eps_dc_probe"))
     args = p.parse_args(argv)
     from datamodules.images import MNISTDataModule
 

@@ -13,7 +13,7 @@ CPU, where it is steadier under other processes' load):
   ``compile_bf16`` (``GuidedFlowModule(compile=True)``, i.e. ``nn.Module.compile``; ``--compile-mode
   reduce-overhead`` is ``compile: {mode: reduce-overhead}``, which captures CUDA graphs on a GPU);
 * ``sample``: ``module.sample`` (guided, w = 2, Euler, ``--nfe`` evaluations) at the task batch, ``fp32`` vs
-  ``sample_precision="bf16"`` (and compiled with ``--compile``).
+  ``precision="bf16"`` (a module's ``sampling: {precision: bf16}``; compiled too with ``--compile``).
 
 ``speedup`` is fp32 eager / variant. ``compile_s`` is the wall time of the first (compiling) call, reported
 apart. For sampling, ``rel_err`` is ``||x_variant - x_fp32|| / ||x_fp32||`` of the samples from the same noise
@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, build_module, example, machine, resolved_config, set_threads, sync, write_results  # noqa: E402
 from timing import interleaved  # noqa: E402
 
-from gf.results import write_table  # noqa: E402
+from gf.evaluation.table import write_table  # noqa: E402
 
 TRAIN_BATCH = {"mnist": 64, "rl_cpu": 64, "tts": 16}
 SAMPLE_BATCH = {"mnist": 64, "rl_cpu": 20, "tts": 8}
@@ -44,7 +44,7 @@ SAMPLE_BATCH = {"mnist": 64, "rl_cpu": 20, "tts": 8}
 
 def _module(name: str, device, ckpt: str | None, compile_: bool, mode: str | None = None):
     if ckpt:
-        from gf.sampling import load_module
+        from gf.evaluation.sweep import load_module
 
         module = load_module(ckpt, device=device)
     else:

@@ -36,7 +36,7 @@ from timing import interleaved  # noqa: E402
 
 from gf.guidance import CPU_BATCHED_MAX_FLOPS, _counted_call, choose_batched, guided_velocity  # noqa: E402
 from gf.nets import MLPVelocityNet  # noqa: E402
-from gf.results import write_table  # noqa: E402
+from gf.evaluation.table import write_table  # noqa: E402
 
 BATCHES = {"mlp": [16, 256, 1024, 4096], "mnist": [1, 4, 16, 32, 64], "rl_cpu": [1, 20, 64, 128, 256], "rl_dd": [1, 20],
            "tts": [1, 4, 8, 16], "imagenet64": [1, 4, 16, 64]}

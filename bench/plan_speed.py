@@ -29,7 +29,7 @@ from gf.nets import TemporalUNet
 from gf.parsing import int_list
 from gf.paths import CosineDiffusionScheduler
 from gf.plotting import _mpl
-from gf.results import ddim_convention, format_table, write_table
+from gf.evaluation.table import ddim_convention, format_table, write_table
 from tasks.rl.module import DiffusionPlanner, FlowPlanner, first_state_known
 from timing import median_time  # bench/timing.py (the script's directory is on sys.path)
 
@@ -41,7 +41,7 @@ def build(kind: str, dim: int, mults, horizon: int, d: int):
     net = TemporalUNet(d, horizon, dim, mults)
     if kind == "flow":
         return FlowPlanner(net, d, 3).eval()
-    return DiffusionPlanner(net, d, 3, scheduler=CosineDiffusionScheduler(200), temperature=0.5).eval()
+    return DiffusionPlanner(net, d, 3, scheduler=CosineDiffusionScheduler(200), sampling={"temperature": 0.5}).eval()
 
 
 def speedups(returns_paths: list[str], ms: dict) -> list[dict]:

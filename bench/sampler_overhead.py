@@ -56,10 +56,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import DEFAULT_BATCHES, RESULTS, build_module, parse_batches, example, machine, set_threads, stacked_inputs, sync, write_results  # noqa: E402
 from timing import interleaved, interleaved_clocks  # noqa: E402
 
-from gf.results import write_table  # noqa: E402
+from gf.evaluation.table import write_table  # noqa: E402
 
 from gf.guidance import GuidedField, guidance_batching  # noqa: E402
-from gf.solvers import odeint  # noqa: E402
+from gf.sampling.ode import odeint  # noqa: E402
 
 GUIDANCE = {"mnist": 2.0, "imagenet64": 2.0, "rl_cpu": 1.5, "rl_dd": 1.5, "tts": 2.0}
 
@@ -117,10 +117,10 @@ def _legacy_guided_velocity(net, t, x, cond, guidance):
 
 
 def legacy_integrate(self, x0, cond, guidance, *, steps, solver, generator, **ode):
-    """The fixed-step solve as it was before the fast paths (``gf.solvers.odeint`` + ``Known``): a step-size
+    """The fixed-step solve as it was before the fast paths (``gf.sampling.ode.odeint`` + ``Known``): a step-size
     subtraction per step, the known coordinates reset before every evaluation as well as after every step, a new
     zero scalar per evaluation. For the side-by-side ``sample_legacy`` variant."""
-    from gf.solvers import FIXED_STEP_SOLVERS, Known, ODESolution
+    from gf.sampling.ode import FIXED_STEP_SOLVERS, Known, ODESolution
 
     known = Known.of(ode.get("known"), x0)
     grid = torch.linspace(0.0, 1.0, int(steps) + 1, dtype=x0.dtype, device=x0.device)

@@ -33,7 +33,7 @@ from timing import interleaved  # noqa: E402
 
 from train_overhead import module_loss  # noqa: E402
 
-from gf.results import write_table  # noqa: E402
+from gf.evaluation.table import write_table  # noqa: E402
 
 GUIDANCE = {"mnist": 2.0, "imagenet64": 2.0, "rl_cpu": 1.5, "rl_dd": 1.5, "tts": 2.0}
 

@@ -16,8 +16,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler  # noqa: E402
-from gf.results import format_table, write_table  # noqa: E402
-from gf.solvers import FIXED_STEP_SOLVERS, odeint  # noqa: E402
+from gf.evaluation.table import format_table, write_table  # noqa: E402
+from gf.sampling.ode import FIXED_STEP_SOLVERS, odeint  # noqa: E402
 from tests.gaussian import GaussianOracle, reference_gaussian, start_noise  # noqa: E402
 
 SCHEDULERS = {"ot": CondOTScheduler, "cosine": CosineScheduler, "vp": VPScheduler}

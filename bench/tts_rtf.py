@@ -61,7 +61,7 @@ def main(argv=None) -> None:
 
     from datamodules.mel import read_manifest
     from gf.precision import native_bf16
-    from gf.sampling import resolve_checkpoint
+    from gf.evaluation.sweep import resolve_checkpoint
     from gf.seeds import generator
     from tasks.tts.evaluate import build_items, load_tts_module
     from tasks.tts.vocoder import GriffinLimVocoder

@@ -28,7 +28,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.9999
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
@@ -70,9 +70,10 @@ model:
         lr: 0.0001
     lr_scheduler: null  # constant
     data_shape: [3, 64, 64]
-    sample_steps: 10
-    sample_solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
-    clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
+    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+      solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
+      steps: 10
+      clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
 data:
   class_path: datamodules.imagenet64.ImageNet64DataModule
   init_args:

@@ -28,7 +28,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.9999
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
@@ -70,8 +70,7 @@ model:
         lr: 0.0001
     lr_scheduler: null  # constant
     data_shape: [3, 64, 64]
-    sample_steps: 10
-    sample_solver: midpoint
+    sampling: {solver: midpoint, steps: 10}
 data:
   class_path: datamodules.imagenet64.ImageNet64DataModule
   init_args:

@@ -24,7 +24,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.998
         # The same EMA for every method (FM-OT, FM-CS, DDPM): averaging starts at step 500, from the weights
@@ -70,10 +70,11 @@ model:
       init_args:
         lr: 0.0005
     data_shape: [1, 32, 32]
-    sample_steps: 20
-    sample_solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
-    clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
-    ddim_eps: null  # from_x1 (ADM): after clipping, DDIM re-derives eps from the clipped x1_hat; raw (diffusers) breaks guidance (README)
+    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+      solver: ddim  # deterministic DDIM; ddpm for ancestral sampling
+      steps: 20
+      clip_x1: 1.0  # clip the predicted image to the data range [-1, 1] in ddpm/ddim (Ho et al. 2020)
+      ddim_eps: from_x1  # ADM: after clipping, DDIM re-derives eps from the clipped x1_hat; raw (diffusers) breaks guidance (README)
 data:
   class_path: datamodules.images.MNISTDataModule
   init_args:

@@ -24,7 +24,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.998
         # The same EMA for every method (FM-OT, FM-CS, DDPM): averaging starts at step 500, from the weights
@@ -70,8 +70,7 @@ model:
       init_args:
         lr: 0.0005
     data_shape: [1, 32, 32]
-    sample_steps: 20
-    sample_solver: midpoint
+    sampling: {solver: midpoint, steps: 20}
 data:
   class_path: datamodules.images.MNISTDataModule
   init_args:

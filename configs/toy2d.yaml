@@ -7,7 +7,7 @@
 #   DDPM:  the `model: class_path:` line -> gf.diffusion.DiffusionModule (eps prediction, VP scheduler by
 #          default); configs/toy2d_ddpm.yaml is that config (also sampling with ddpm, 50 steps). On the command
 #          line, --model.class_path gf.diffusion.DiffusionModule keeps this config's init_args that the new class
-#          takes (the net with its ${...}; sample_solver midpoint: the probability-flow ODE); it still writes to
+#          takes (the net with its ${...}; sampling with midpoint: the probability-flow ODE); it still writes to
 #          runs/toy2d unless --trainer.default_root_dir says otherwise.
 seed_everything: 0
 trainer:
@@ -26,7 +26,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.999
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
@@ -53,8 +53,7 @@ model:
       init_args:
         lr: 0.001
     data_shape: [2]
-    sample_steps: 20
-    sample_solver: midpoint
+    sampling: {solver: midpoint, steps: 20}
 data:
   class_path: datamodules.toy2d.Toy2DMixtureDataModule
   init_args:

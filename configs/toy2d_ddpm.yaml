@@ -19,7 +19,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.999
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
@@ -46,8 +46,7 @@ model:
       init_args:
         lr: 0.001
     data_shape: [2]
-    sample_steps: 50
-    sample_solver: ddpm
+    sampling: {solver: ddpm, steps: 50}
 data:
   class_path: datamodules.toy2d.Toy2DMixtureDataModule
   init_args:

@@ -13,8 +13,9 @@ class SamplesWriter(BasePredictionWriter):
     """Writes the samples of ``gf predict`` to ``{output_dir}/predictions_rank{R}.pt``.
 
     The file holds ``samples`` and ``cond`` (all predict batches concatenated, in the order of
-    ``batch_indices``) with the NFE of every batch and the sampler settings; ``output_dir`` defaults to the trainer's
-    ``default_root_dir``.
+    ``batch_indices``) with the NFE of every batch and the sampler settings (``guidance``, ``steps``, ``solver`` and
+    ``sampling``, the fields of the module's :meth:`~gf.module.GuidedFlowModule.default_spec`); ``output_dir``
+    defaults to the trainer's ``default_root_dir``.
     """
 
     def __init__(self, output_dir: str | None = None) -> None:
@@ -28,6 +29,7 @@ class SamplesWriter(BasePredictionWriter):
         conds = [p["cond"] for p in predictions if p.get("cond") is not None]
         cond = torch.cat([c.cpu() for c in conds]) if conds and all(isinstance(c, torch.Tensor) for c in conds) else conds
         path = out / f"predictions_rank{trainer.global_rank}.pt"
+        spec = pl_module.default_spec()  # what predict_step sampled with: the module's ``sampling``
         torch.save({"samples": samples, "cond": cond, "batch_indices": batch_indices,
-                    "nfe": [p["nfe"] for p in predictions], "guidance": pl_module.sample_guidance,
-                    "steps": pl_module.sample_steps, "solver": pl_module.sample_solver}, path)
+                    "nfe": [p["nfe"] for p in predictions], "guidance": spec.label,
+                    "steps": spec.steps, "solver": spec.solver, "sampling": spec.fields()}, path)

@@ -183,3 +183,20 @@ def import_class(path: str, base: type, source: Any, what: str) -> type:
     if not (isinstance(target, type) and issubclass(target, base)):
         raise TypeError(f"{source} holds a {path}, which is not a {base.__name__}")
     return target
+
+
+# --- what a checkpoint says about its DataModule ----------------------------------------------------------------
+
+def datamodule_class_path(checkpoint: Mapping[str, Any]) -> str | None:
+    """The class path of the checkpoint's DataModule: the config's (``_class_path``) or the module's record."""
+    hp = checkpoint.get("datamodule_hyper_parameters") or {}
+    path = hp.get("_class_path") if hasattr(hp, "get") else None
+    return path or checkpoint.get("gf_datamodule")
+
+
+def datamodule_state(checkpoint: Mapping[str, Any]) -> Any:
+    """The DataModule ``state_dict`` Lightning saved in ``checkpoint`` (``None`` when there is none)."""
+    path = datamodule_class_path(checkpoint)
+    if not path:
+        return None
+    return checkpoint.get(path.rpartition(".")[2])

@@ -244,7 +244,7 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
 
     from gf.evaluation.arguments import sampling_specs
     from gf.plotting import plot_samples
-    from gf.sampling import class_conditions, load_module, resolve_checkpoint, sample_sweep, save_samples
+    from gf.evaluation.sweep import class_conditions, load_module, resolve_checkpoint, sample_sweep, save_samples
 
     ckpt = resolve_checkpoint(args.ckpt)
     module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None)
@@ -282,7 +282,7 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
 def _check_unconditional(module, ckpt, guidance) -> None:
     """Without class labels ``gf sample`` samples the null condition: refuse guidance it cannot apply."""
     from gf.nets.base import condition_kind
-    from gf.schedules import guidance_label
+    from gf.guidance.schedules import guidance_label
 
     kind = condition_kind(module.net)
     weights = [guidance_label(w) for w in guidance]
@@ -329,12 +329,14 @@ def task_sample_parser(task_cls) -> argparse.ArgumentParser:
     return parser
 
 
-USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate}} ...
+USAGE = """usage: gf {{fit,validate,test,predict,sample,evaluate,select,samplers}} ...
 
   gf fit -c CONFIG [--key value ...]      train (LightningCLI; also validate, test, predict)
   gf sample --ckpt CKPT [--guidance ...]  samples at several guidance weights -> .pt/.npz + PNG
   gf sample --task NAME [...]             a task's own sampler (tts: --text "..." -> out.wav)
   gf evaluate --task NAME [...]           run a task's evaluation (known: {tasks})
+  gf select --val T --test T --metric M   choose settings on validation rows, report them on test
+  gf samplers [--markdown]                the registered samplers and their options
 
   gf fit --help, gf sample --help, gf evaluate --task NAME --help for the options.
   --trust-checkpoint (any command): load checkpoints that need arbitrary pickled objects (can run code)."""
@@ -383,6 +385,31 @@ def main(argv: Sequence[str] | None = None) -> None:
             os.environ[TRUST_ENV] = trusted_before
 
 
+def samplers_main(argv: Sequence[str]) -> str:
+    """``gf samplers``: every registered sampler and option (``--markdown``: the table docs/evaluation.md embeds)."""
+    from gf.sampling import all_options, get_sampler, options_markdown, readers, sampler_names
+
+    p = OneLineArgumentParser(prog="gf samplers", description="list the registered samplers and their options")
+    p.add_argument("--markdown", action="store_true", help="print the docs' markdown table")
+    args = p.parse_args(list(argv))
+    if args.markdown:
+        text = options_markdown()
+    else:
+        lines = ["samplers:"]
+        for name in sampler_names(aliases=False):
+            cls = get_sampler(name)
+            nfe = "adaptive" if cls.stages is None else f"{cls.stages} NFE/step"
+            alias = f" (= {', '.join(cls.aliases)})" if cls.aliases else ""
+            lines.append(f"  {name}{alias} [{nfe}]: {cls.description}")
+        lines.append("options:")
+        for name, opt in all_options().items():
+            lines.append(f"  --{name.replace('_', '-')} (default {opt.default}; {', '.join(readers(name))}): "
+                         f"{opt.help}")
+        text = "\n".join(lines) + "\n"
+    sys.stdout.write(text)
+    return text
+
+
 def _dispatch(args: list[str], argv: Sequence[str] | None) -> None:
     if not args or args[0] in ("-h", "--help"):
         from gf.tasks import known_tasks
@@ -393,6 +420,12 @@ def _dispatch(args: list[str], argv: Sequence[str] | None) -> None:
         sample_main(args[1:])
     elif args and args[0] == "evaluate":
         evaluate_main(args[1:])
+    elif args[0] == "select":  # choose on validation rows, report on test (gf.evaluation.selection)
+        from gf.evaluation.selection import select_main
+
+        select_main(args[1:])
+    elif args[0] == "samplers":
+        samplers_main(args[1:])
     else:
         GFCLI(args=None if argv is None else args)
 

@@ -15,7 +15,7 @@ leaves eps-prediction's ``x1_hat`` undefined at ``t = 0``: the same path and tim
 Guidance combines noise predictions with the same convention as the flows, ``eps~ = (1 - w) eps(x) + w eps(x | y)``
 (``w = 1``: unguided).
 
-Samplers (``solver=``, the same for every Gaussian-path module, :mod:`gf.stochastic`), on a grid of ``K = steps``
+Samplers (``solver=``, the same for every Gaussian-path module, :mod:`gf.sampling.path`), on a grid of ``K = steps``
 steps, one NFE each (uniform in ``t``; with a discrete-time schedule such as Decision Diffuser's 200-step cosine one,
 :class:`gf.paths.CosineDiffusionScheduler`, ``K`` of its trained steps, evenly respaced):
 
@@ -24,14 +24,14 @@ steps, one NFE each (uniform in ``t``; with a discrete-time schedule such as Dec
   (Decision Diffuser's low-temperature sampling; ``1.0`` is plain DDPM).
 * ``"ddim"``: deterministic DDIM (Song et al. 2021), ``x_s = alpha_s x1_hat + sigma_s eps_hat``.
 * ``"sde"``: Euler-Maruyama on the reverse SDE (SiT's sampler).
-* any :data:`gf.solvers.METHODS` name: the probability-flow ODE, i.e. the eps prediction turned into a
+* any :data:`gf.sampling.ode.METHODS` name: the probability-flow ODE, i.e. the eps prediction turned into a
   velocity with Lemma 1 (:meth:`gf.paths.AffineGaussianPath.epsilon_to_velocity`) and integrated like a flow.
 
 Here ``x1_hat = (x_t - sigma_t eps_hat) / alpha_t`` (v: ``(alpha_t x_t - sigma_t v_hat) / (alpha_t^2 +
 sigma_t^2)``), optionally clipped to ``[-clip_x1, clip_x1]``. Guidance is linear in the network output and
-the conversions are linear in it too, so guiding eps or v gives the same field. The module's ``temperature``
-(stored as the core's ``sample_temperature``), ``clip_x1`` and ``ddim_eps`` are its defaults
-(:meth:`DiffusionModule.default_spec`); a call's :class:`gf.evaluation.SampleSpec` replaces them.
+the conversions are linear in it too, so guiding eps or v gives the same field. The module's ``sampling``
+(``temperature``, ``clip_x1``, ``ddim_eps``, ...) is its default; a call's :class:`gf.sampling.SampleSpec`
+replaces it.
 """
 
 from __future__ import annotations
@@ -42,37 +42,42 @@ import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 
-from gf.evaluation.spec import DDIM_EPS, SampleSpec
 from gf.guidance import guided_velocity
 from gf.module import GuidedFlowModule, _clipped
 from gf.paths import Scheduler, VPScheduler
-from gf.stochastic import Denoised
+from gf.sampling.path import Denoised
+from gf.sampling.spec import SampleSpec
 
-__all__ = ["DiffusionModule", "DDIM_EPS", "PREDICTIONS"]
+__all__ = ["DiffusionModule", "PREDICTIONS"]
 
-PREDICTIONS = ("epsilon", "v")
+PREDICTIONS = ("epsilon", "v", "x1")
 
 
 class DiffusionModule(GuidedFlowModule):
     """Guided DDPM/DDIM: the network predicts the noise ``x0`` instead of the velocity.
 
+    Its ``sampling`` default is ``ddpm`` with 50 steps; its fields that matter most for a DDPM: ``temperature`` (the
+    noise scale of the stochastic steps, ``ddpm``/``ancestral``/``sde``; Decision Diffuser's low temperature; 1.0 =
+    DDPM), ``clip_x1`` (clip the predicted data ``x1_hat`` to ``[-clip_x1, clip_x1]``; unset: off) and ``ddim_eps``
+    (the noise a ``ddim`` step carries when ``clip_x1`` clipped ``x1_hat``: ``"raw"`` keeps the predicted eps,
+    diffusers' ``DDIMScheduler``; ``"from_x1"``, the default, re-derives it from the clipped ``x1_hat``, ADM's
+    ``ddim_sample``. With guidance, ``raw`` falls apart as an eps net trains: on MNIST-5k (NFE 20, w = 2) the eps
+    net's class agreement went 0.980 -> 0.660 from step 2,000 to 6,000 with ``raw``, while ``from_x1`` had 0.994 at
+    step 6,000 and the same FD at w = 1 (10.5); v + raw fell to 0.746 at w = 2 by step 2,000; without clipping the two
+    are the same). Checkpoints written with the former ``temperature``/``clip_x1``/``ddim_eps`` arguments load with
+    them as sampling fields.
+
     Args (beyond :class:`GuidedFlowModule`'s):
-        temperature: the default noise scale of the stochastic steps (``ddpm``, ``ancestral``, ``sde``; Decision
-            Diffuser's low temperature; 1.0 = DDPM), :class:`GuidedFlowModule`'s ``sample_temperature``.
-        clip_x1: clip the predicted data ``x1_hat`` to ``[-clip_x1, clip_x1]`` in ``ddpm``/``ddim`` (``None``: off).
         ode_t_max: the probability-flow ODE evaluates VP coefficients at ``min(t, ode_t_max)``, since
             ``d_sigma_t`` diverges at ``t = 1``.
-        prediction: what the network predicts: ``"epsilon"`` (the noise ``x0``; the paper's setting) or ``"v"``.
-        ddim_eps: the noise a ``ddim`` step carries when ``clip_x1`` clipped ``x1_hat``: ``"raw"`` keeps the
-            predicted eps (diffusers' ``DDIMScheduler``), ``"from_x1"`` re-derives it from the clipped ``x1_hat``
-            (ADM's ``ddim_sample``). Default (``None``): ``"from_x1"`` for every prediction. With guidance,
-            ``raw`` falls apart as an eps net trains: on MNIST-5k (README, NFE 20, w = 2) the eps net's class
-            agreement went 0.980 -> 0.660 from step 2,000 to 6,000 with ``raw``, while ``from_x1`` had 0.994 at
-            step 6,000 and the same FD at w = 1 (10.5); v + raw fell to 0.746 at w = 2 by step 2,000.
-            Without clipping the two are the same (step 6,000, unclipped: 0.992 at w = 2).
+        prediction: what the network predicts: ``"epsilon"`` (the noise ``x0``; the paper's setting), ``"v"`` or
+            ``"x1"`` (the data itself, ``||x1_theta - x1||^2``; on a flow's path, FM-OT or FM-CS, this is a flow
+            whose velocity is derived from its data prediction, ``u = d_alpha x1_hat + d_sigma eps_hat`` with
+            ``eps_hat = (x - alpha x1_hat) / sigma``).
     """
 
-    _temperature_option = "temperature"  # stored as the core's sample_temperature
+    sampling_defaults = {"solver": "ddpm", "steps": 50, "guidance": 1.0}
+    legacy_sampling_keys = {"temperature": "temperature", "clip_x1": "clip_x1", "ddim_eps": "ddim_eps"}
 
     def __init__(
         self,
@@ -82,17 +87,11 @@ class DiffusionModule(GuidedFlowModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float | str = 1.0,
-        sample_steps: int = 50,
-        sample_solver: str = "ddpm",
-        temperature: float = 1.0,
-        clip_x1: float | None = None,
+        sampling: dict[str, Any] | None = None,
         ode_t_max: float = 1.0 - 1e-4,
         prediction: str = "epsilon",
-        ddim_eps: str | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str | None = None,
     ) -> None:
         super().__init__(
             net=net,
@@ -101,13 +100,9 @@ class DiffusionModule(GuidedFlowModule):
             optimizer=optimizer,
             lr_scheduler=lr_scheduler,
             data_shape=data_shape,
-            sample_guidance=sample_guidance,
-            sample_steps=sample_steps,
-            sample_solver=sample_solver,
+            sampling=sampling,
             nonfinite=nonfinite,
             compile=compile,
-            sample_precision=sample_precision,
-            sample_temperature=temperature,
         )
         if prediction not in PREDICTIONS:
             raise ValueError(f"unknown prediction {prediction!r}; choose one of {PREDICTIONS}")
@@ -119,17 +114,17 @@ class DiffusionModule(GuidedFlowModule):
                 "eps) / alpha is undefined at t = 0 (prediction='v' is defined there)"
             )
         self._alpha0_zero = not alpha0 > 0  # v-prediction on FM-OT / FM-CS: the ODE velocity avoids dividing by alpha
-        self.clip_x1, self.ode_t_max = clip_x1, float(ode_t_max)
-        if ddim_eps is None:
-            ddim_eps = "from_x1"
-        if ddim_eps not in DDIM_EPS:
-            raise ValueError(f"unknown ddim_eps {ddim_eps!r}; choose 'raw' (diffusers) or 'from_x1' (ADM)")
-        self.prediction, self.ddim_eps = prediction, ddim_eps
-        if "ddim_eps" in self.hparams:  # checkpoints keep the resolved convention, not None, so a later default
-            self.hparams["ddim_eps"] = ddim_eps  # cannot change how they sample
+        self.ode_t_max = float(ode_t_max)
+        self.prediction = prediction
+        if "sampling" in self.hparams:  # checkpoints keep the resolved DDIM convention, so a later default cannot
+            self.hparams["sampling"] = {**dict(self.hparams["sampling"] or {}),  # change how they sample
+                                        "ddim_eps": self.sampling.ddim_eps}
 
     def regression_target(self, ps) -> Tensor:
-        """The noise ``x0`` (``||eps_theta - x0||^2``), or ``v = alpha x0 - sigma x1`` for v-prediction."""
+        """The noise ``x0`` (``||eps_theta - x0||^2``), ``v = alpha x0 - sigma x1`` for v-prediction, or the data
+        ``x1`` for data prediction."""
+        if self.prediction == "x1":
+            return ps.x1
         return ps.x0 if self.prediction == "epsilon" else self.path.v_target(ps.x0, ps.x1, ps.t)
 
     def guided_prediction(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
@@ -139,12 +134,9 @@ class DiffusionModule(GuidedFlowModule):
     def guided_epsilon(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
         """The guided noise prediction ``(1 - w) eps(x) + w eps(x | y)``."""
         out = self.guided_prediction(t, x, cond, guidance)
+        if self.prediction == "x1":
+            return self.path.x1_to_epsilon(out, x, t)
         return out if self.prediction == "epsilon" else self.path.v_to_epsilon(out, x, t)
-
-    def default_spec(self) -> SampleSpec:
-        """The checkpoint's sampling defaults (its ``temperature`` is the core's ``sample_temperature``), with its
-        ``clip_x1`` and ``ddim_eps``."""
-        return super().default_spec().replace(clip_x1=self.clip_x1, ddim_eps=self.ddim_eps)
 
     def denoiser(self, cond: Any, spec: SampleSpec):
         """``(t, x) -> Denoised(x1_hat, eps_hat)`` from the guided network output (eps or v) directly; ``x1_hat``
@@ -155,6 +147,8 @@ class DiffusionModule(GuidedFlowModule):
             out = self.guided_prediction(t, x, cond, guidance)
             if self.prediction == "epsilon":
                 d = Denoised(self.path.epsilon_to_x1(out, x, t), out)
+            elif self.prediction == "x1":  # the path samplers never evaluate at t = 1 (sigma = 0)
+                d = Denoised(out, self.path.x1_to_epsilon(out, x, t))
             else:
                 d = Denoised(self.path.v_to_x1(out, x, t), self.path.v_to_epsilon(out, x, t))
             return _clipped(self.path, d, x, t, clip, from_x1)
@@ -165,6 +159,10 @@ class DiffusionModule(GuidedFlowModule):
         """Probability-flow velocity of the guided noise prediction (Lemma 1, linear in ``eps``); on a path with
         ``alpha_0 = 0`` (v-prediction only) ``d_alpha x1_hat + d_sigma eps_hat``, which is defined at ``t = 0``."""
         t_ode = torch.clamp(torch.as_tensor(t), max=self.ode_t_max)
+        if self.prediction == "x1":  # eps_hat = (x - alpha x1_hat) / sigma at t <= ode_t_max (sigma_1 = 0)
+            x1 = self.guided_prediction(t, x, cond, guidance)
+            c = self.path.coefficients(t_ode, x)
+            return c.d_alpha_t * x1 + c.d_sigma_t * self.path.x1_to_epsilon(x1, x, t_ode)
         if self._alpha0_zero:
             v = self.guided_prediction(t, x, cond, guidance)
             c = self.path.coefficients(t_ode, x)

@@ -98,7 +98,7 @@ def _device_for(local_rank: int, world: int) -> torch.device:
     if not torch.cuda.is_available():
         return torch.device("cpu")
     if world == 1:
-        return torch.device("cuda")  # the current CUDA device, as gf.sampling.default_device()
+        return torch.device("cuda")  # the current CUDA device, as gf.evaluation.sweep.default_device()
     count = torch.cuda.device_count()
     if local_rank >= count:
         if os.environ.get("GF_DIST_BACKEND") == "gloo":  # ranks may share GPUs through gloo (not through NCCL)

@@ -10,12 +10,13 @@ Training (``algo:training``, the CFM loss ``e:cfm_loss``)::
 
 Sampling (``algo:sampling_general``, ``algo:sampling_rl``) integrates the guided field
 ``(1 - w) u(x) + w u(x | y)`` (``w = 1``: unguided) from ``x0 ~ N(0, noise_std^2 I)`` at
-``t = 0`` to ``t = 1`` with :func:`gf.solvers.odeint`, or steps on the path with the predicted data and noise
-(``ancestral``/``ddpm``, ``ddim``, ``sde``: :mod:`gf.stochastic`); ``known`` holds coordinates fixed. How to
-sample is a :class:`gf.evaluation.SampleSpec` passed per call (``sample(cond, spec=...)``); the module's
-``sample_*`` arguments are only its defaults (:meth:`GuidedFlowModule.default_spec`).
+``t = 0`` to ``t = 1`` with :func:`gf.sampling.ode.odeint`, or steps on the path with the predicted data and noise
+(``ancestral``/``ddpm``, ``ddim``, ``sde``: :mod:`gf.sampling.path`); ``known`` holds coordinates fixed. How to
+sample is a :class:`gf.sampling.SampleSpec` passed per call (``sample(cond, spec=...)``); the module's
+``sampling`` argument is only its default (:meth:`GuidedFlowModule.default_spec`).
 
-EMA: add Lightning's ``EMAWeightAveraging`` callback (see ``configs/``). It swaps the
+EMA: add :class:`gf.ema.EMAWeightAveraging` (Lightning's, which also keeps the trained weights when a fit ends before
+the average's first update; see ``configs/``). It swaps the
 averaged weights in for validation, copies them in when training ends, and writes
 them to the checkpoint's ``state_dict`` (raw weights under ``current_model_state``),
 so ``GuidedFlowModule.load_from_checkpoint(path)`` yields the EMA weights and
@@ -35,26 +36,27 @@ import inspect
 import os
 import warnings
 from contextvars import ContextVar
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 
-from gf.checkpoint import check_state_dict, import_class, read_checkpoint, resolve_checkpoint, trusted
-from gf.evaluation.data import datamodule_state
-from gf.evaluation.spec import SampleSpec
+from gf.checkpoint import (check_state_dict, datamodule_class_path, datamodule_state, import_class, read_checkpoint,
+                           resolve_checkpoint, trusted)
+from gf.sampling.spec import SampleSpec
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
 from gf.precision import check_precision, resolve_sample_precision, sampling_autocast
-from gf.schedules import GuidanceSchedule, parse_guidance
+from gf.guidance.schedules import GuidanceSchedule, parse_guidance
 from gf.seeds import seed_torch, step_seed
-from gf.solvers import ADAPTIVE_METHODS, Known, ODESolution, check_steps, odeint
-from gf.stochastic import Denoised, check_solver, path_step, sample_path
-from gf.time_grids import parse_time_grid, time_grid_label
-from gf.time_sampling import loss_weight, parse_time_sampler
+from gf.sampling.base import SamplingProblem, get_sampler
+from gf.sampling.ode import Known, ODESolution
+from gf.sampling.path import Denoised
+from gf.sampling.time_grids import check_time_grid, parse_time_grid
+from gf.training.time_sampling import loss_weight, parse_time_sampler
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
 
@@ -162,19 +164,40 @@ def _detached_factory(factory: Any) -> Any:
     return functools.partial(cls, **factory.keywords)
 
 
-def _recorded_class(checkpoint_path: Any, cls: type, trust: bool | None = None) -> type:
-    """The module class named by a checkpoint's ``_class_path`` hyper-parameter (``cls`` when absent).
+def _recorded_class(checkpoint_path: Any, cls: type, trust: bool | None = None) -> tuple[type, dict]:
+    """The module class named by a checkpoint's ``_class_path`` hyper-parameter (``cls`` when absent), and the
+    checkpoint's hyper-parameters.
 
     Reads the checkpoint with :func:`gf.checkpoint.read_checkpoint` (memory-mapped: the tensors are not read), so a
     missing, truncated, corrupted or unsafe file fails here with one line.
     """
     if not isinstance(checkpoint_path, (str, os.PathLike)):
-        return cls
+        return cls, {}
     ckpt = read_checkpoint(checkpoint_path, map_location="cpu", trust=trust, mmap=True)
-    path = (ckpt.get("hyper_parameters") or {}).get("_class_path")
+    hparams = dict(ckpt.get("hyper_parameters") or {})
+    path = hparams.get("_class_path")
     if not path:
-        return cls
-    return import_class(path, cls, checkpoint_path, "module")
+        return cls, hparams
+    return import_class(path, cls, checkpoint_path, "module"), hparams
+
+
+#: the init arguments that set the sampling default before ``sampling`` existed, and the spec field each set
+LEGACY_SAMPLING = {"sample_guidance": "guidance", "sample_steps": "steps", "sample_solver": "solver",
+                   "sample_precision": "precision", "sample_time_grid": "time_grid",
+                   "sample_temperature": "temperature"}
+
+
+def legacy_sampling(cls: type, hparams: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The ``sampling`` of a checkpoint written with the former arguments (:data:`LEGACY_SAMPLING`, and a class's
+    own :attr:`GuidedFlowModule.legacy_sampling_keys` such as a DDPM's ``temperature``), or ``None`` when it has
+    ``sampling`` or none of them. Unset (``None``) values are left out: the class's default holds."""
+    if "sampling" in hparams:
+        return None
+    keys = {**LEGACY_SAMPLING, **getattr(cls, "legacy_sampling_keys", {})}
+    found = {field: hparams[old] for old, field in keys.items() if old in hparams}
+    if not found:
+        return None
+    return {k: v for k, v in found.items() if v is not None}
 
 
 class GuidedFlowModule(LightningModule):
@@ -187,8 +210,14 @@ class GuidedFlowModule(LightningModule):
         optimizer: optimizer factory (default ``Adam(lr=1e-4)``, the paper's ImageNet setting).
         lr_scheduler: optional LR-scheduler factory (the paper uses a constant rate).
         data_shape: shape of one sample; inferred from the first training batch when not given.
-        sample_guidance, sample_steps, sample_solver: defaults for :meth:`sample` (and ``predict``);
-            ``sample_guidance`` is a weight or a schedule spec (:func:`gf.schedules.parse_guidance`).
+        sampling: how :meth:`sample` (``gf sample``, ``predict``, evaluation callbacks) samples when a call says
+            nothing else: the fields of a :class:`gf.sampling.SampleSpec` (``solver``, ``steps``, ``guidance`` -- a
+            weight or a schedule spec, :func:`gf.guidance.schedules.parse_guidance` --, ``precision``, ``time_grid``,
+            ``temperature``, ``clip_x1``, ...; ``gf samplers`` lists every option), over the class's
+            :attr:`sampling_defaults`. ``precision`` left out follows ``trainer.precision`` during ``gf fit`` (the
+            checkpoint records the choice), fp32 otherwise; ``auto`` is bf16 where the device runs it natively
+            (:mod:`gf.precision`). Checkpoints written with the former ``sample_*`` arguments load with them
+            translated (:func:`legacy_sampling`).
         nonfinite: what a non-finite training loss does: ``"error"`` stops training with a
             ``FloatingPointError`` naming the step and the batch's source; ``"skip"`` skips the batch (no
             backward, no weight change) and counts it in ``nonfinite_skipped`` (logged as
@@ -198,27 +227,17 @@ class GuidedFlowModule(LightningModule):
             ``torch.compile`` options (``{"mode": "max-autotune"}``). The first forward of each shape compiles
             (minutes on a CPU); ``bench/fast_paths.py`` reports that time and the gain. Checkpoints record it;
             ``load_from_checkpoint(path, compile=False)`` loads one uncompiled.
-        sample_precision: ``"32"``, ``"bf16"`` (the network's forwards in :meth:`sample` under bf16 autocast; the
-            solver state stays fp32) or ``"auto"`` (bf16 where the device runs it natively, :mod:`gf.precision`);
-            unset (``None``), it follows ``trainer.precision`` during ``gf fit`` (and the checkpoint records the
-            choice), fp32 otherwise.
         train_time: the distribution of training times: ``"uniform"`` (the paper's ``U[0, 1]``),
             ``"logit_normal:M:S"`` or ``"knots:cosine:T"`` (a cosine DDPM's noise levels on this path);
-            :mod:`gf.time_sampling`. A discrete-time scheduler always trains on its own knots.
+            :mod:`gf.training.time_sampling`. A discrete-time scheduler always trains on its own knots.
         loss_weighting: ``"none"`` (the paper's) or ``"v"`` (the velocity error weighted into v-prediction's loss;
-            :func:`gf.time_sampling.loss_weight`).
-        sample_time_grid: the default time grid of fixed-step sampling: ``"uniform"`` (the paper's) or
-            ``"sway:S"`` (F5-TTS's sway sampling) or ``"snr-cosine:T"`` (a ``T``-step cosine DDPM's noise levels on
-            this path), :mod:`gf.time_grids`.
-        sample_temperature: the default scale ``T`` of the noise that the stochastic samplers inject
-            (:mod:`gf.stochastic`): an ``ancestral``/``ddpm`` step draws ``x_s = mean + T std z`` from the posterior
-            ``q(x_s | x_t, x1_hat)``, an ``sde`` step scales its Brownian increment by ``T``. ``T = 1`` samples the
-            model's own distribution, ``T < 1`` sharpens, ``T = 0`` takes the posterior mean (deterministic); the
-            ODE solvers and ``ddim`` ignore it.
+            :func:`gf.training.time_sampling.loss_weight`).
     """
 
-    #: the init argument that sets ``sample_temperature`` (errors name it; DiffusionModule calls it ``temperature``)
-    _temperature_option = "sample_temperature"
+    #: the sampling of this class when the config says nothing (a subclass changes what it needs)
+    sampling_defaults: dict[str, Any] = {"solver": "euler", "steps": 10, "guidance": 1.0}
+    #: former init arguments of this class that set a sampling field (:func:`legacy_sampling`)
+    legacy_sampling_keys: dict[str, str] = {}
 
     def __init__(
         self,
@@ -228,32 +247,22 @@ class GuidedFlowModule(LightningModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float | str = 1.0,
-        sample_steps: int = 10,
-        sample_solver: str = "euler",
+        sampling: dict[str, Any] | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
-        sample_time_grid: str = "uniform",
-        sample_temperature: float = 1.0,
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
             raise ValueError(f"p_uncond must be in [0, 1], got {p_uncond}")
         check_mode(nonfinite)
-        try:  # a misspelled solver or a step count of 0 fails here, not at the first sample
-            check_solver(sample_solver)
-        except ValueError as e:
-            raise ValueError(f"{type(self).__name__} sample_solver: {e}") from None
-        check_steps(sample_steps, f"{type(self).__name__} sample_steps")
-        try:  # the rule for a valid temperature is SampleSpec's
-            sample_temperature = SampleSpec(temperature=sample_temperature).temperature
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{type(self).__name__} {self._temperature_option}: {e}") from None
-        self.sample_precision = (None if sample_precision is None else
-                                 check_precision(sample_precision, f"{type(self).__name__} sample_precision"))
+        # a misspelled solver or a step count of 0 fails here, not at the first sample
+        self.sampling, self._sampling_precision_given = self._sampling_spec(sampling)
+        # the steps a fixed-step solver takes when a call switches from an adaptive default to it
+        given_steps = (sampling.asdict() if isinstance(sampling, SampleSpec) else dict(sampling or {})).get("steps")
+        self._fixed_steps = self.sampling.steps or SampleSpec(
+            steps=given_steps or self.sampling_defaults.get("steps", 10)).steps
         if not isinstance(compile, (bool, dict)):
             raise TypeError(f"{type(self).__name__} compile must be true, false or a dict of torch.compile "
                             f"options; got {compile!r}")
@@ -273,16 +282,6 @@ class GuidedFlowModule(LightningModule):
         self.optimizer_factory = _detached_factory(optimizer)
         self.lr_scheduler_factory = _detached_factory(lr_scheduler)
         self.data_shape = tuple(data_shape) if data_shape is not None else None
-        try:
-            self.sample_guidance = parse_guidance(sample_guidance)
-        except ValueError as e:
-            raise ValueError(f"{type(self).__name__} sample_guidance: {e}") from None
-        self.sample_steps, self.sample_solver = sample_steps, sample_solver
-        self.sample_temperature = sample_temperature
-        try:
-            self.sample_time_grid = time_grid_label(sample_time_grid)
-        except ValueError as e:
-            raise ValueError(f"{type(self).__name__} sample_time_grid: {e}") from None
         self.last_nfe: int | None = None
         self.nonfinite = nonfinite
         self.nonfinite_skipped = 0  # batches skipped for a non-finite loss (nonfinite="skip"), checkpointed
@@ -294,17 +293,53 @@ class GuidedFlowModule(LightningModule):
         # evaluation tables record it, since a path such as last.ckpt names different weights as training goes on
         self.checkpoint_step: int | None = None
         # the state_dict of the DataModule this module was trained on (its data facts: an RL normalizer, a TTS phone
-        # set), taken at the start of fit or from the checkpoint Lightning saved it in (gf.evaluation.data)
+        # set), taken at the start of fit or from the checkpoint Lightning saved it in (gf.checkpoint.datamodule_state)
         self.data_state: Any = None
         self.data_class: str | None = None
 
     # --- hyper-parameters: enough to rebuild the module from a checkpoint alone -------------------------------
+
+    @classmethod
+    def _sampling_spec(cls, sampling: Any) -> tuple[SampleSpec, bool]:
+        """The module's default :class:`SampleSpec`: :attr:`sampling_defaults` with ``sampling`` over them, and
+        whether ``sampling`` chose the precision. Errors name the field (``GuidedFlowModule sampling.solver: ...``)."""
+        if sampling is None:
+            sampling = {}
+        if isinstance(sampling, SampleSpec):
+            sampling = sampling.asdict()
+        if not isinstance(sampling, Mapping):
+            raise TypeError(f"{cls.__name__} sampling must be a mapping of SampleSpec fields (solver: euler, steps: "
+                            f"10, ...), got {type(sampling).__name__}")
+        declared = SampleSpec.declared_options()
+        # an option left unset (None) where None is not a value of it takes the class default (a YAML ``ddim_eps: null``)
+        sampling = {k: v for k, v in dict(sampling).items()
+                    if not (v is None and k in declared and not declared[k].nullable)}
+        values = {**cls.sampling_defaults, **sampling}
+        given = values.get("precision") is not None
+        if not given:
+            values.pop("precision", None)
+        solver = values.get("solver", "euler")
+        for name, value in values.items():  # each field on its own first, so the error names the one at fault
+            try:
+                SampleSpec(**({"solver": solver} if name != "solver" else {}), **{name: value})
+            except TypeError as e:
+                raise ValueError(f"{cls.__name__} sampling: {e}") from None
+            except ValueError as e:
+                raise ValueError(f"{cls.__name__} sampling.{name}: {e}") from None
+        try:
+            spec = SampleSpec(**{"precision": "32", **values})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{cls.__name__} sampling: {e}") from None
+        return spec, given
 
     def _save_hparams(self) -> None:
         frame = inspect.currentframe().f_back  # GuidedFlowModule.__init__; Lightning walks up to subclasses
         with warnings.catch_warnings():  # the net is recorded as class path + init args below, not pickled
             warnings.filterwarnings("ignore", message=r".*is an instance of `nn.Module`")
             self.save_hyperparameters(frame=frame)
+        if isinstance(self._hparams.get("sampling"), SampleSpec):  # a spec passed in Python: recorded as its fields
+            spec = self._hparams["sampling"]
+            self._hparams["sampling"] = {**spec.asdict(), "guidance": spec.label}
         if "_instantiator" in self._hparams:  # made by the CLI: class paths and init args are already recorded
             return
         # Made in Python: replace objects by {"class_path", "init_args"} so load_from_checkpoint can rebuild them.
@@ -350,7 +385,10 @@ class GuidedFlowModule(LightningModule):
         ``--trust-checkpoint`` sets); ``weights_only`` is ignored (trusting a file is the user's call). A bad file,
         or one of another model or shape, raises :class:`gf.checkpoint.CheckpointError` with one line.
         """
-        target = _recorded_class(checkpoint_path, cls, trust=trust)
+        target, hparams = _recorded_class(checkpoint_path, cls, trust=trust)
+        old = legacy_sampling(target, hparams)
+        if old is not None and "sampling" not in kwargs:  # Lightning drops arguments the class no longer takes
+            kwargs["sampling"] = {**old, **({} if hparams.get("sampling") is None else hparams["sampling"])}
         if isinstance(checkpoint_path, (str, os.PathLike)):
             checkpoint_path = resolve_checkpoint(checkpoint_path)
         token = _LOADING.set((checkpoint_path, strict))
@@ -368,7 +406,7 @@ class GuidedFlowModule(LightningModule):
              known: Known | tuple[Tensor, Tensor] | None = None, loss_mask: Tensor | None = None) -> Tensor:
         """The CFM loss of ``e:cfm_loss`` on a batch (one ``t``, ``x0`` and dropout draw per sample).
 
-        ``known`` (a :class:`gf.solvers.Known`, as at sampling) conditions on given coordinates the way
+        ``known`` (a :class:`gf.sampling.ode.Known`, as at sampling) conditions on given coordinates the way
         ``algo:sampling_rl`` samples: they are set to their values in ``x_t`` and left out of the loss
         (the RL planner's current state). ``loss_mask`` (bool, broadcastable to ``x1``) restricts the loss to
         the coordinates where it is true without touching ``x_t``: Voicebox-style infilling, whose context is
@@ -515,7 +553,7 @@ class GuidedFlowModule(LightningModule):
         return loss
 
     def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
-        """``{"samples", "cond", "nfe"}`` for the conditions of a batch, with the module's ``sample_*`` defaults."""
+        """``{"samples", "cond", "nfe"}`` for the conditions of a batch, with the module's ``sampling`` default."""
         x1, cond = unpack_batch(batch)
         samples = self.sample(cond=cond, num_samples=x1.shape[0] if cond is None else None)
         return {"samples": samples, "cond": cond, "nfe": self.last_nfe}
@@ -559,19 +597,20 @@ class GuidedFlowModule(LightningModule):
         if dm is not None:
             self.data_class = f"{type(dm).__module__}.{type(dm).__qualname__}"
             self.data_state = dm.state_dict() or None
-        if self.sample_precision is None:  # unset: sample as the trainer trains (recorded in the checkpoint)
+        if not self._sampling_precision_given:  # unset: sample as the trainer trains (recorded in the checkpoint)
             requested = getattr(self.trainer, "gf_precision", {}).get("requested")
             if requested == "auto":  # the same rule wherever the checkpoint samples (a GPU run evaluated on a CPU)
-                self.sample_precision = "auto"
+                precision = "auto"
             else:
-                self.sample_precision = "bf16" if str(self.trainer.precision).startswith("bf16") else "32"
-            if "sample_precision" in self.hparams:
-                self.hparams["sample_precision"] = self.sample_precision
+                precision = "bf16" if str(self.trainer.precision).startswith("bf16") else "32"
+            self.sampling, self._sampling_precision_given = self.sampling.replace(precision=precision), True
+            if "sampling" in self.hparams:
+                self.hparams["sampling"] = {**dict(self.hparams["sampling"] or {}), "precision": precision}
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["gf_data_shape"] = list(self.data_shape) if self.data_shape is not None else None
         checkpoint["gf_train_state"] = {"nonfinite_skipped": self.nonfinite_skipped, "rng_seed": self.rng_seed}
-        if self.data_class is not None:  # where Lightning's copy of the DataModule state is (gf.evaluation.data)
+        if self.data_class is not None:  # where Lightning's copy of the DataModule state is (gf.checkpoint.datamodule_state)
             checkpoint["gf_datamodule"] = self.data_class
         if self._trainer is not None:  # what precision: auto chose (gf.trainer.GFTrainer)
             checkpoint["gf_precision"] = {**getattr(self.trainer, "gf_precision", {}),
@@ -592,8 +631,6 @@ class GuidedFlowModule(LightningModule):
         step = checkpoint.get("global_step")
         self.checkpoint_step = int(step) if step is not None else None
         if "state_dict" in checkpoint:  # a whole checkpoint (not hooks called by hand on a part of one)
-            from gf.evaluation.data import datamodule_class_path
-
             self.data_class = datamodule_class_path(checkpoint)
             self.data_state = datamodule_state(checkpoint)
 
@@ -608,22 +645,26 @@ class GuidedFlowModule(LightningModule):
         p = next(self.parameters(), None)
         return p.device if p is not None else torch.device("cpu")
 
+    @property
+    def sample_precision(self) -> str | None:
+        """The sampling precision the module was given or chose during fit (``None``: not yet chosen)."""
+        return self.sampling.precision if self._sampling_precision_given else None
+
     def default_spec(self) -> SampleSpec:
-        """How this module samples when a call says nothing else: its ``sample_*`` arguments (the checkpoint's)."""
-        return SampleSpec(solver=self.sample_solver, steps=self.sample_steps, guidance=self.sample_guidance,
-                          precision=resolve_sample_precision(self.sample_precision, self._param_device()),
-                          time_grid=self.sample_time_grid, temperature=self.sample_temperature)
+        """How this module samples when a call says nothing else: its ``sampling`` spec (the checkpoint's), with a
+        precision ``auto`` resolved for the module's device."""
+        return self.sampling.replace(precision=resolve_sample_precision(self.sample_precision, self._param_device()))
 
     def resolve_spec(self, spec: SampleSpec | None = None, **changes: Any) -> SampleSpec:
         """``spec`` (default :meth:`default_spec`) with the ``changes`` that are not ``None``; a precision ``auto``
         is resolved for this module's device (:func:`gf.precision.resolve_sample_precision`)."""
         spec = self.default_spec() if spec is None else spec
         if not isinstance(spec, SampleSpec):
-            raise TypeError(f"spec must be a gf.evaluation.SampleSpec, got {type(spec).__name__}")
+            raise TypeError(f"spec must be a gf.sampling.SampleSpec, got {type(spec).__name__}")
         given = {k: v for k, v in changes.items() if v is not None}
         target = given.get("solver", spec.solver)
-        if target not in ADAPTIVE_METHODS and given.get("steps", spec.steps) is None:
-            given["steps"] = self.sample_steps  # from an adaptive default to a fixed-step solver: the module's steps
+        if get_sampler(target).stages is not None and given.get("steps", spec.steps) is None:
+            given["steps"] = self._fixed_steps  # from an adaptive default to a fixed-step solver: the module's steps
         spec = spec.replace(**given) if given else spec
         if spec.precision == "auto":
             spec = spec.replace(precision=resolve_sample_precision("auto", self._param_device()))
@@ -649,16 +690,16 @@ class GuidedFlowModule(LightningModule):
     def time_grid(self, spec: SampleSpec, like: Tensor, t_grid: Tensor | Sequence[float] | None = None) -> Tensor | None:
         """The flow times a solve visits: ``t_grid`` when given; for the path samplers on a discrete-time schedule
         (:class:`gf.paths.DiscreteScheduler`) ``steps`` of its trained steps, evenly respaced; else the spec's
-        ``time_grid`` of ``steps`` steps (:mod:`gf.time_grids`), or ``None`` for an ODE method on the uniform grid
+        ``time_grid`` of ``steps`` steps (:mod:`gf.sampling.time_grids`), or ``None`` for an ODE method on the uniform grid
         (the solver's own) and for adaptive methods."""
         if t_grid is not None:
             grid = torch.as_tensor(t_grid, dtype=like.dtype, device=like.device)
-            if spec.is_path_sampler and (grid.ndim != 1 or grid.numel() < 2 or not bool((grid[1:] > grid[:-1]).all())):
-                raise ValueError(f"t_grid for {spec.solver} must be a strictly increasing 1-D sequence of >= 2 times")
-            return grid
+            return check_time_grid(grid, f"t_grid of {spec.solver}", increasing=spec.is_path_sampler)
+        if spec.steps is None:  # adaptive: its own steps
+            return None
         uniform = spec.time_grid == "uniform"
         if not spec.is_path_sampler:
-            if uniform or spec.solver in ADAPTIVE_METHODS:
+            if uniform:
                 return None
             return parse_time_grid(spec.time_grid).grid(spec.steps, dtype=like.dtype, device=like.device,
                                                         scheduler=self.scheduler)
@@ -666,7 +707,7 @@ class GuidedFlowModule(LightningModule):
             if not uniform:
                 raise ValueError(f"time_grid {spec.time_grid!r}: {spec.solver} on a discrete-time schedule "
                                  f"({type(self.scheduler).__name__}) steps on its trained knots; give --time-grid "
-                                 "uniform (or the module's sample_time_grid: uniform)")
+                                 "uniform (or the module's sampling.time_grid: uniform)")
             knots = self.scheduler.num_timesteps
             if spec.steps > knots:
                 raise ValueError(f"{spec.solver} steps={spec.steps}, but the model was trained on {knots} diffusion "
@@ -711,20 +752,20 @@ class GuidedFlowModule(LightningModule):
     ) -> Tensor | ODESolution:
         """Sample ``x1`` from ``x0 ~ N(0, noise_std^2 I)`` as ``spec`` says (``w = 1``: unguided).
 
-        ``spec`` (a :class:`gf.evaluation.SampleSpec`; default :meth:`default_spec`) gives the solver, steps,
+        ``spec`` (a :class:`gf.sampling.SampleSpec`; default :meth:`default_spec`) gives the solver, steps,
         guidance, precision, starting-noise std and the path samplers' options; ``guidance``, ``steps``,
         ``solver``, ``noise_std``, ``precision``, ``atol`` and ``rtol`` given here replace its fields for this call.
         Nothing is stored on the module but ``last_nfe``.
 
-        ``guidance`` is a weight, a per-sample ``(B,)`` tensor, a :class:`gf.schedules.GuidanceSchedule` or a
-        spec string such as ``"interval:2.0:0.2:0.8"`` (:func:`gf.schedules.parse_guidance`).
+        ``guidance`` is a weight, a per-sample ``(B,)`` tensor, a :class:`gf.guidance.schedules.GuidanceSchedule` or a
+        spec string such as ``"interval:2.0:0.2:0.8"`` (:func:`gf.guidance.schedules.parse_guidance`).
 
         ``cond`` is a batch of conditions (one sample each) or ``None`` (unconditional, give ``num_samples``).
-        ``solver`` is any of :data:`gf.stochastic.SOLVERS`: an ODE method (adaptive ones ignore ``steps``) or a path
+        ``solver`` is any registered sampler (:func:`gf.sampling.sampler_names`): an ODE method (adaptive ones ignore ``steps``) or a path
         sampler (``ancestral``/``ddpm``, ``ddim``, ``sde``), whose injected noise comes from ``generator``;
-        ``t_grid`` replaces the grid. ``known`` (a :class:`gf.solvers.Known` or ``(mask, values)``) holds
+        ``t_grid`` replaces the grid. ``known`` (a :class:`gf.sampling.ode.Known` or ``(mask, values)``) holds
         coordinates fixed. The NFE used is stored in ``self.last_nfe``; ``return_solution=True`` returns the whole
-        :class:`gf.solvers.ODESolution` (with the trajectory when ``return_trajectory``). ``precision``:
+        :class:`gf.sampling.ode.ODESolution` (with the trajectory when ``return_trajectory``). ``precision``:
         ``"32"``, or ``"bf16"`` autocast for the network (:mod:`gf.precision`).
 
         The solve runs under ``torch.inference_mode`` (no autograd bookkeeping per operator: 3 % of a batch-1
@@ -747,17 +788,15 @@ class GuidedFlowModule(LightningModule):
 
     def _integrate(self, x0: Tensor, cond: Any, spec: SampleSpec, *, generator: torch.Generator | None,
                    t_grid=None, known=None, return_trajectory: bool = False) -> ODESolution:
-        """Solve with ``spec``: the ODE of the guided field, or a path sampler on :meth:`time_grid`."""
-        grid = self.time_grid(spec, x0, t_grid)
+        """Solve with ``spec``'s sampler (:mod:`gf.sampling.base`): the guided field, and for path samplers the
+        denoiser with the spec's clipping, on :meth:`time_grid`."""
         guidance = spec.guidance
-        if not spec.is_path_sampler:
-            fixed_grid = spec.solver in ADAPTIVE_METHODS or grid is not None
-            return odeint(lambda t, x: self.velocity(t, x, cond, guidance), x0, method=spec.solver,
-                          steps=None if fixed_grid else spec.steps, t_grid=grid, known=known, atol=spec.atol,
-                          rtol=spec.rtol, return_trajectory=return_trajectory)
-        step = path_step(spec.solver, spec.temperature, spec.sde_diffusion, spec.sde_norm, spec.sde_last_step)
-        return sample_path(step, self.denoiser(cond, spec), self.scheduler, x0, grid,
-                           known=Known.of(known, x0), generator=generator, return_trajectory=return_trajectory)
+        problem = SamplingProblem(
+            x0=x0, velocity=lambda t, x: self.velocity(t, x, cond, guidance), steps=spec.steps,
+            grid=lambda name: self.time_grid(spec, x0, t_grid),
+            denoiser=lambda options: self.denoiser(cond, spec), scheduler=self.scheduler, known=known,
+            generator=generator, return_trajectory=return_trajectory)
+        return spec.sampler().sample(problem)
 
 
 def _guidance_field(guidance: Any) -> Any:

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import argparse
 
-from gf.schedules import parse_guidance
+from gf.guidance.schedules import parse_guidance
 
 __all__ = ["OneLineArgumentParser", "positive_int", "float_list", "int_list", "positive_int_list", "solver_name",
-           "solver_list", "str_list", "guidance_value", "guidance_list", "clip_value"]
+           "solver_list", "str_list", "guidance_value", "guidance_list"]
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -59,12 +59,12 @@ def positive_int_list(text: str) -> list[int]:
 
 
 def solver_name(text: str) -> str:
-    """A sampler name: one of :data:`gf.stochastic.SOLVERS` (the ODE methods and the path samplers)."""
-    from gf.stochastic import SOLVERS
+    """A registered sampler name (:func:`gf.sampling.sampler_names`: the ODE methods and the path samplers)."""
+    from gf.sampling import sampler_names
 
     text = text.strip()
-    if text not in SOLVERS:
-        raise argparse.ArgumentTypeError(f"unknown solver {text!r}; known solvers: {', '.join(SOLVERS)}")
+    if text not in sampler_names():
+        raise argparse.ArgumentTypeError(f"unknown solver {text!r}; known solvers: {', '.join(sampler_names())}")
     return text
 
 
@@ -95,16 +95,3 @@ def guidance_list(text: str) -> list:
         return [parse_guidance(v) for v in str_list(text)]
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def clip_value(text: str) -> float | str:
-    """``--clip-x1``: a positive bound ``"5"`` -> ``5.0``, or ``"none"`` (no clipping)."""
-    if text.strip().lower() == "none":
-        return "none"
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
-    return value

@@ -3,6 +3,10 @@
 A task is a :class:`Task` subclass registered by name, either with :func:`register_task` or through
 the ``gf.tasks`` entry-point group of an installed package (``tasks/`` registers its plugins in
 ``pyproject.toml``). The core never imports task code directly.
+
+An evaluation task is usually written on the template :class:`gf.evaluation.task.EvaluationTask` (a :class:`Task`
+that loads the checkpoint, keys, reuses, writes and prints the rows; the task declares its cells and how to measure
+one); :class:`Task` itself asks only for :meth:`Task.add_arguments` and :meth:`Task.run`.
 """
 
 from __future__ import annotations

@@ -32,6 +32,8 @@ class GaussianOracle(nn.Module):
         r = torch.linalg.solve(C, (x - c.alpha_t * self.mu).T).T
         if self.predict == "epsilon":
             return c.sigma_t * r
+        if self.predict == "x1":  # E[x1 | x]
+            return self.mu + c.alpha_t * r @ self.cov.T
         if self.predict == "v":  # v = alpha E[x0 | x] - sigma E[x1 | x]
             return c.alpha_t * c.sigma_t * r - c.sigma_t * (self.mu + c.alpha_t * r @ self.cov.T)
         # d_sigma * sigma = d(sigma^2)/2dt; for VP it is -alpha d_alpha, finite at t = 1 where d_sigma = -inf

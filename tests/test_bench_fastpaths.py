@@ -8,7 +8,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from gf.guidance import GuidedField, guidance_batching, guided_velocity
 from gf.nets import MLPVelocityNet, TemporalUNet
-from gf.solvers import FIXED_STEP_SOLVERS, Known, odeint
+from gf.sampling.ode import FIXED_STEP_SOLVERS, Known, odeint
 
 
 def plain_odeint(f, x0, method, steps, known=None):

@@ -4,11 +4,11 @@ import pytest
 import torch
 from torch import nn
 
-import gf.guidance as G
+import gf.guidance.field as G
 from gf.guidance import GuidedField, choose_batched, guidance_batching, guided_velocity
 from gf.module import GuidedFlowModule
 from gf.nets import ADMUNet, MLPVelocityNet, TemporalUNet, VoiceboxNet
-from gf.schedules import parse_guidance
+from gf.guidance.schedules import parse_guidance
 
 
 class Recorder(nn.Module):

@@ -72,8 +72,14 @@ def test_misspelled_key_names_the_key(tmp_path):
     bad.write_text(CONFIG.read_text().replace("p_uncond:", "p_uncnd:"))
     proc = gf("fit", "-c", bad, "--trainer.max_steps", 1, cwd=tmp_path, check=False)
     assert proc.returncode != 0 and "p_uncnd" in proc.stderr
-    proc = gf("fit", "-c", CONFIG, "--model.init_args.sample_stpes", 3, cwd=tmp_path, check=False)
-    assert proc.returncode != 0 and "sample_stpes" in proc.stderr
+    proc = gf("fit", "-c", CONFIG, "--model.init_args.sampling.stpes", 3, "--trainer.max_steps", 1, cwd=tmp_path,
+              check=False)
+    assert proc.returncode != 0 and "GuidedFlowModule sampling: SampleSpec has no field(s) ['stpes']" in proc.stderr
+    # the former sample_* arguments are gone: refused with the arguments the module takes
+    proc = gf("fit", "-c", CONFIG, "--model.init_args.sample_steps", 3, "--trainer.max_steps", 1, cwd=tmp_path,
+              check=False)
+    assert proc.returncode != 0 and "--model.init_args.sample_steps (command line): unknown key" in proc.stderr
+    assert "sampling" in proc.stderr
 
 
 def test_interpolation_follows_command_line_overrides(tmp_path):
@@ -129,6 +135,9 @@ def test_predict_writes_samples(trained):
        "--ckpt_path", trained / "run" / "checkpoints" / "last.ckpt", cwd=trained)
     pred = torch.load(trained / "run" / "predictions_rank0.pt", weights_only=False)
     assert pred["samples"].shape == (300, 2) and pred["cond"].shape == (300,) and pred["nfe"] == [40, 40]
+    # the config's sampling: {solver: midpoint, steps: 20}, recorded with the samples
+    assert (pred["solver"], pred["steps"], pred["guidance"]) == ("midpoint", 20, 1.0)
+    assert pred["sampling"]["solver"] == "midpoint" and pred["sampling"]["steps"] == 20
 
 
 def test_usage_lists_every_subcommand(tmp_path):

@@ -94,8 +94,8 @@ def test_ancestral_ddpm_on_all_steps_is_decision_diffusers_p_sample_loop():
     """K = T ancestral steps at temperature 0.5 reproduce DDPM's discrete posterior (Ho et al.; DD's p_sample)."""
     T, temp = 20, 0.5
     sched = CosineDiffusionScheduler(T)
-    module = DiffusionModule(MLPVelocityNet(dim=3, num_classes=2, width=8), scheduler=sched, temperature=temp,
-                             p_uncond=0.0)
+    module = DiffusionModule(MLPVelocityNet(dim=3, num_classes=2, width=8), scheduler=sched,
+                             sampling={"temperature": temp}, p_uncond=0.0)
     module.net = _EpsNet()
     x_T = torch.randn(4, 3, generator=torch.Generator().manual_seed(1))
     ours = module.sample(x0=x_T, steps=T, solver="ddpm", generator=torch.Generator().manual_seed(2))

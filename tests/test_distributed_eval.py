@@ -98,7 +98,7 @@ def tiny_diffusion():
     from tests.test_unet import tiny
 
     torch.manual_seed(0)
-    return DiffusionModule(tiny(), data_shape=[1, 16, 16], sample_solver="ddpm").eval()
+    return DiffusionModule(tiny(), data_shape=[1, 16, 16], sampling={"solver": "ddpm"}).eval()
 
 
 def tiny_hopper_planner():
@@ -132,7 +132,7 @@ def _rank(rank, world, port, out, with_rl):
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    from gf.sampling import sample_sweep
+    from gf.evaluation.sweep import sample_sweep
 
     result = {}
     with distributed_context(backend="gloo", timeout_s=180) as ctx:
@@ -178,7 +178,7 @@ def test_two_gloo_ranks_equal_one_process(tmp_path):
 
 
 def _compare_with_one_process(out, with_rl):
-    from gf.sampling import sample_sweep
+    from gf.evaluation.sweep import sample_sweep
 
     r0, r1 = torch.load(f"{out}.0", weights_only=False), torch.load(f"{out}.1", weights_only=False)
     assert r0["ordered"] == [f"r{i % 2}:{i}" for i in range(10)] and r1["ordered"] is None
@@ -208,7 +208,7 @@ def test_sweep_batches_do_not_depend_on_each_other():
     """Each batch's result is a function of the seed and its index (the one seed rule, gf.seeds): its starting noise
     is its samples' slice of the root stream, its injected noise its own stream; batches sampled one at a time and
     out of order are the sweep's, and sample i's noise does not depend on the batch size."""
-    from gf.sampling import RootNoise, sample_sweep
+    from gf.evaluation.sweep import RootNoise, sample_sweep
     from gf.seeds import eval_seed
 
     m = tiny_diffusion()

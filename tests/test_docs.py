@@ -1,4 +1,5 @@
-"""Every command in README.md, docs/ and results/README.md against the code, so the docs cannot drift from it.
+"""Every command in README.md, docs/, results/README.md and results/notes/ against the code, so the docs cannot drift
+from it.
 
 * ``gf fit|validate|test|predict -c CONFIG ...`` with a shipped config: ``--print_config`` (the config and every
   override parse);
@@ -6,7 +7,8 @@
   command's own parser takes every option and value;
 * ``python tools/X.py ...``: the tool exists and its ``--help`` lists every option used;
 * ``bash tools/X.sh SUB``: the script exists and has the subcommand;
-* the README's Python API block runs (it trains a toy flow for a few seconds).
+* the README's Python API block runs (it trains a toy flow for a few seconds);
+* every relative link and picture in those docs resolves (a file or folder, and a ``#heading`` where one is named).
 
 Inline code spans are checked the same way where they are complete commands; placeholders (``CONFIG``, ``RUN``,
 ``...``) make a span a pattern, whose option names alone are checked.
@@ -26,7 +28,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "results" / "README.md"]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "results" / "README.md",
+        *sorted((ROOT / "results" / "notes").glob("*.md"))]
+NOTES = ("image.md", "rl.md", "tts.md")  # results/notes/: the narrative behind results/README.md, per task
 PLACEHOLDER = re.compile(r"\b(CONFIG|CKPT|CKPT_OR_DIR|RUN|NAME|DIR|FILE|PATH|TASK|OUT|SUB|N|K|W|STEP)\b|\.\.\.|\[|<")
 
 
@@ -133,6 +137,20 @@ def _parse_gf(argv: list[str], pattern: bool) -> None:
             except SystemExit as e:
                 raise AssertionError(err.getvalue().strip()) from e
         return
+    if sub == "samplers":  # it only prints: run it
+        with contextlib.redirect_stdout(io.StringIO()):
+            cli.samplers_main([a for a in argv[2:] if not a.startswith("[")])
+        return
+    if sub == "select":  # its options must parse (the tables are a doc's placeholders)
+        from gf.evaluation.selection import select_parser
+
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            try:
+                select_parser().parse_args(argv[2:])
+            except SystemExit as e:
+                raise AssertionError(err.getvalue().strip()) from e
+        return
     assert sub in ("-h", "--help"), f"unknown gf subcommand {sub!r}"
 
 
@@ -191,3 +209,67 @@ def test_readme_python_api_block_runs(tmp_path, monkeypatch):
     code = block.replace("max_steps=500", "max_steps=20")  # the same code, shorter
     exec(compile(code, "README.md (Python API)", "exec"), {"__name__": "readme"})
     assert (tmp_path / "runs" / "api" / "flow.ckpt").is_file()
+
+
+def _slug(heading: str) -> str:
+    """The anchor GitHub gives a heading: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"[`*]", "", heading).strip().lower()
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def _anchors(doc: Path) -> set[str]:
+    seen: dict[str, int] = {}
+    out = set()
+    for heading in re.findall(r"^#{1,6}\s+(.+?)\s*#*$", re.sub(r"```.*?```", "", doc.read_text(), flags=re.S), re.M):
+        slug = _slug(heading)
+        out.add(slug if slug not in seen else f"{slug}-{seen[slug]}")
+        seen[slug] = seen.get(slug, 0) + 1
+    return out
+
+
+def _links(doc: Path) -> list[str]:
+    """The targets of the doc's Markdown links and pictures, code blocks and spans left out."""
+    text = re.sub(r"`[^`\n]*`", "", re.sub(r"```.*?```", "", doc.read_text(), flags=re.S))
+    return re.findall(r"\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)", text)
+
+
+def _broken_links(doc: Path) -> list[str]:
+    broken = []
+    for target in _links(doc):
+        if re.match(r"^[a-z][a-z0-9+.-]*:", target):  # https:, mailto: ...
+            continue
+        path, _, anchor = target.partition("#")
+        dest = (doc.parent / path).resolve() if path else doc
+        if not dest.exists():
+            broken.append(target)
+        elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
+            broken.append(target)
+    return broken
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=[str(d.relative_to(ROOT)) for d in DOCS])
+def test_every_link_resolves(doc):
+    assert not _broken_links(doc), f"{doc.relative_to(ROOT)}: broken links {_broken_links(doc)}"
+
+
+def test_link_check_sees_a_broken_link(tmp_path):
+    (tmp_path / "there.md").write_text("# A heading, `code` and 2,500 steps\n")
+    doc = tmp_path / "doc.md"
+    doc.write_text("[ok](there.md) [ok](there.md#a-heading-code-and-2500-steps) ![ok](there.md)\n"
+                   "[gone](notes/missing.md) ![gone](missing.png) [no heading](there.md#nowhere) "
+                   "[web](https://example.org/x) `[in code](missing.md)`\n")
+    assert _broken_links(doc) == ["notes/missing.md", "missing.png", "there.md#nowhere"]
+
+
+def test_results_is_a_report():
+    """results/README.md is one page per task (table, figure, command); the narrative is in results/notes/."""
+    text = (ROOT / "results" / "README.md").read_text()
+    assert len(text.splitlines()) <= 250
+    for note in NOTES:
+        assert (ROOT / "results" / "notes" / note).is_file() and f"(notes/{note})" in text, note
+    for folder in ("image", "rl", "tts"):
+        assert f"]({folder}/" in text and (ROOT / "results" / folder).is_dir(), folder
+    assert len(re.findall(r"^!\[", text, re.M)) >= 3  # a figure per task
+    old = re.compile(r"results/(mnist_|eps_dc_probe|diffusers_crosscheck|before_groupnorm_fix)")
+    for doc in DOCS:
+        assert not old.findall(doc.read_text()), f"{doc.relative_to(ROOT)} names a path from before results/image/"

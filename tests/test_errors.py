@@ -108,21 +108,21 @@ def test_wanted_devices(devices, expected):
 
 @pytest.mark.parametrize("spec", ["nan", "inf", "-inf", float("nan"), "interval:nan:0.2:0.8", "linear:1:inf"])
 def test_guidance_must_be_finite(spec):
-    from gf.schedules import parse_guidance
+    from gf.guidance.schedules import parse_guidance
 
     with pytest.raises(ValueError, match="must be a finite number"):
         parse_guidance(spec)
 
 
 def test_negative_and_fractional_guidance_are_allowed():
-    from gf.schedules import parse_guidance
+    from gf.guidance.schedules import parse_guidance
 
     assert parse_guidance("-1") == -1.0 and parse_guidance(0.5) == 0.5
 
 
 @pytest.mark.parametrize("steps", [0, -3, 2.5, "10", True, None])
 def test_steps_must_be_positive_integers(steps):
-    from gf.solvers import check_steps, odeint
+    from gf.sampling.ode import check_steps, odeint
 
     with pytest.raises(ValueError, match="integer >= 1|needs steps >= 1"):
         odeint(lambda t, x: x, torch.zeros(2, 1), "euler", steps=steps)
@@ -138,12 +138,15 @@ def test_unknown_solver_lists_the_known_ones():
     from gf.nets import MLPVelocityNet
 
     net = MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1)
-    with pytest.raises(ValueError, match="GuidedFlowModule sample_solver: unknown solver 'rk99'; known solvers: "
+    with pytest.raises(ValueError, match="GuidedFlowModule sampling.solver: unknown solver 'rk99'; known solvers: "
                                          "euler, midpoint, heun, rk4, dopri5"):
-        GuidedFlowModule(net, sample_solver="rk99")
-    with pytest.raises(ValueError, match="GuidedFlowModule sample_steps must be an integer >= 1, got 0"):
-        GuidedFlowModule(net, sample_steps=0)
-    module = DiffusionModule(net, sample_solver="ddim")
+        GuidedFlowModule(net, sampling={"solver": "rk99"})
+    with pytest.raises(ValueError, match="GuidedFlowModule sampling.steps: steps of 'euler' must be an integer >= 1, "
+                                         "got 0"):
+        GuidedFlowModule(net, sampling={"steps": 0})
+    with pytest.raises(ValueError, match="GuidedFlowModule sampling: SampleSpec has no field"):
+        GuidedFlowModule(net, sampling={"sample_steps": 5})  # a misspelled field is refused, not ignored
+    module = DiffusionModule(net, sampling={"solver": "ddim"})
     with pytest.raises(ValueError, match="unknown solver 'rk99'; known solvers: euler, .*, ancestral, ddpm, ddim, sde"):
         module.sample(cond=torch.zeros(2, dtype=torch.long), shape=(2,), solver="rk99")
 
@@ -154,7 +157,7 @@ def test_ddpm_steps_beyond_the_trained_knots():
     from gf.paths import CosineDiffusionScheduler
 
     module = DiffusionModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1),
-                             scheduler=CosineDiffusionScheduler(num_timesteps=20), sample_steps=5)
+                             scheduler=CosineDiffusionScheduler(num_timesteps=20), sampling={"steps": 5})
     cond = torch.zeros(2, dtype=torch.long)
     assert module.sample(cond=cond, shape=(2,), steps=20, solver="ddpm").shape == (2, 2)
     with pytest.raises(ValueError, match=r"ddim steps=21, but the model was trained on 20 diffusion steps .*1\.\.20"):
@@ -226,11 +229,11 @@ def test_class_path_override_rewrites_to_the_whole_spec(tmp_path, capsys):
     from gf.module import GuidedFlowModule
 
     cfg = str(CONFIGS / "toy2d.yaml")
-    argv = ["fit", "-c", cfg, "--model.init_args.sample_steps", "7", "--model.class_path", "DiffusionModule", "--x"]
+    argv = ["fit", "-c", cfg, "--model.init_args.sampling.steps", "7", "--model.class_path", "DiffusionModule", "--x"]
     import gf.diffusion  # noqa: F401  (a bare class name resolves among imported subclasses)
 
     out = rewrite_class_path_overrides(argv, {"model": GuidedFlowModule})
-    assert out[:3] == argv[:3] and out[3] == "--model" and out[5:] == ["--model.init_args.sample_steps", "7", "--x"]
+    assert out[:3] == argv[:3] and out[3] == "--model" and out[5:] == ["--model.init_args.sampling.steps", "7", "--x"]
     spec = json.loads(out[4])
     assert spec["class_path"] == "gf.diffusion.DiffusionModule" and spec["prior_init_args"] == "discard"
     assert spec["init_args"]["net"]["init_args"]["num_classes"] == "${.....data.init_args.num_components}"
@@ -360,13 +363,13 @@ def test_cli_sample_options_out_of_range(tmp_path, option, message):
 @pytest.mark.slow
 def test_cli_config_values_out_of_range(tmp_path):
     cfg = CONFIGS / "toy2d.yaml"
-    line = error_line(gf("fit", "-c", cfg, "--model.init_args.sample_guidance", "nan", "--trainer.max_steps", 1,
+    line = error_line(gf("fit", "-c", cfg, "--model.init_args.sampling.guidance", "nan", "--trainer.max_steps", 1,
                          cwd=tmp_path), "gf fit", alone=False)
-    assert "model (gf.module.GuidedFlowModule): GuidedFlowModule sample_guidance: guidance weight 'nan' must be a " \
-           "finite number" in line and "Union" not in line
-    line = error_line(gf("fit", "-c", cfg, "--model.init_args.sample_solver", "rk99", "--trainer.max_steps", 1,
+    assert "model (gf.module.GuidedFlowModule): GuidedFlowModule sampling.guidance: guidance weight 'nan' must be " \
+           "a finite number" in line and "Union" not in line
+    line = error_line(gf("fit", "-c", cfg, "--model.init_args.sampling.solver", "rk99", "--trainer.max_steps", 1,
                          cwd=tmp_path), "gf fit", alone=False)
-    assert "sample_solver: unknown solver 'rk99'; known solvers: euler" in line and "Union" not in line
+    assert "sampling.solver: unknown solver 'rk99'; known solvers: euler" in line and "Union" not in line
     line = error_line(gf("fit", "-c", cfg, "--data.init_args.std", "-1", cwd=tmp_path), "gf fit", alone=False)
     assert line.startswith("gf fit: data (datamodules.toy2d.Toy2DMixtureDataModule): std must be > 0, got -1.0")
 

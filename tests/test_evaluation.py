@@ -9,10 +9,24 @@ import pytest
 import torch
 
 from gf.evaluation import PeriodicEval, ResultTable, SampleSpec, provenance, steps_for_nfe, weights_digest
-from gf.evaluation.spec import SOLVER_FIELDS
-from gf.sampling import RootNoise
+from gf.evaluation.sweep import RootNoise
 from gf.seeds import AUGMENT, SHUFFLE, derive_seed, eval_seed, step_seed
-from gf.stochastic import SOLVERS
+
+#: what each built-in sampler reads, written out by hand (the registry must agree)
+_GRID, _TOL = ("time_grid",), ("atol", "rtol")
+READS = {**{m: _GRID for m in ("euler", "midpoint", "heun", "rk4")},
+         **{m: _TOL for m in ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")},
+         "ancestral": ("temperature", "clip_x1", "time_grid"), "ddpm": ("temperature", "clip_x1", "time_grid"),
+         "ddim": ("clip_x1", "ddim_eps", "time_grid"),
+         "sde": ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "time_grid")}
+SOLVERS = tuple(READS)
+
+
+def test_the_registry_holds_the_built_in_samplers_and_what_they_read():
+    from gf.sampling import reads, sampler_names
+
+    assert set(sampler_names()) == set(READS)
+    assert {s: reads(s) for s in READS} == READS
 
 
 # --- SampleSpec -------------------------------------------------------------------------------------------------
@@ -26,9 +40,9 @@ def test_spec_fields_name_what_the_solver_reads(solver):
     assert {"solver", "steps", "guidance", "seed", "precision", "noise_std"} <= set(f)
     for name in ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "atol", "rtol",
                  "time_grid"):
-        assert (f.get(name) is not None) == (name in SOLVER_FIELDS[solver]), name
+        assert (f.get(name) is not None) == (name in READS[solver]), name
     # two specs that sample alike have the same fields: a temperature means nothing to euler
-    if "temperature" not in SOLVER_FIELDS[solver]:
+    if "temperature" not in READS[solver]:
         assert spec.replace(temperature=0.9).fields() == f
     assert json.dumps(f)  # rows are JSON
 
@@ -76,10 +90,10 @@ def test_a_module_samples_with_the_spec_of_the_call_and_keeps_its_defaults():
     from gf.module import GuidedFlowModule
     from gf.nets import MLPVelocityNet
 
-    m = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1), data_shape=[2], sample_steps=7)
+    m = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1), data_shape=[2], sampling={"steps": 7})
     before = m.default_spec()
     sol = m.sample(cond=torch.tensor([0, 1]), spec=SampleSpec(solver="midpoint", steps=3), return_solution=True)
-    assert sol.nfe == 6 and m.default_spec() == before and m.sample_steps == 7
+    assert sol.nfe == 6 and m.default_spec() == before and m.sampling.steps == 7
     assert m.resolve_spec(None, steps=2).steps == 2 and m.resolve_spec(None).steps == 7
 
 
@@ -269,8 +283,8 @@ def test_a_spec_moves_from_an_adaptive_default_to_a_fixed_step_solver():
     from gf.module import GuidedFlowModule
     from gf.nets import MLPVelocityNet
 
-    m = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1), sample_solver="dopri5",
-                         sample_steps=6, data_shape=[2])
+    m = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1), sampling={"solver": "dopri5",
+                         "steps": 6}, data_shape=[2])
     assert m.default_spec().steps is None and m.resolve_spec(None, solver="euler").steps == 6
 
 

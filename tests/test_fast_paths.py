@@ -81,10 +81,12 @@ def test_bf16_sampling_is_close_to_fp32_and_keeps_an_fp32_state(cls, solver):
 
 
 def test_sample_precision_default_and_errors():
-    m = module(sample_precision="bf16")
-    assert m.sample_precision == "bf16" and m.hparams["sample_precision"] == "bf16"
-    with pytest.raises(ValueError, match="sample_precision must be one of 32, bf16, auto; got 'fp8'"):
-        module(sample_precision="fp8")
+    m = module(sampling={"precision": "bf16"})
+    assert m.sample_precision == "bf16" and m.hparams["sampling"] == {"precision": "bf16"}
+    assert m.default_spec().precision == "bf16"
+    with pytest.raises(ValueError, match="sampling.precision: sample precision must be one of 32, bf16, auto; got "
+                                         "'fp8'"):
+        module(sampling={"precision": "fp8"})
     with pytest.raises(ValueError, match="one of 32, bf16, auto"):
         m.sample(cond=torch.tensor([0]), precision="16")
     assert check_precision("32") == "32"
@@ -120,7 +122,7 @@ def test_compiled_net_samples_and_trains_like_the_eager_one():
 
 
 def test_sweep_and_grid_callback_take_a_precision():
-    from gf.sampling import sample_sweep
+    from gf.evaluation.sweep import sample_sweep
     from tasks.image.callbacks import SampleGridCallback
 
     m = module()

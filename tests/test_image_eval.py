@@ -285,7 +285,7 @@ def _rank_generate(rank, world, port, out):
 
     from gf.distributed import current
     from gf.module import GuidedFlowModule
-    from gf.sampling import sample_sweep
+    from gf.evaluation.sweep import sample_sweep
     from tests.test_unet import tiny
 
     torch.set_num_threads(1)
@@ -342,9 +342,12 @@ def test_sweep_plot_separates_ddim_conventions(tmp_path):
             row(1.0, "from_x1", 12.0, solver="ddpm"), dict(row(2.0, "raw", 19.0), clip_x1=None),
             dict(row(2.0, "from_x1", 30.0), step=2000)]
     assert {series_label(series(r)) for r in rows} == {
-        "DDPM (ddim, raw, clip 1.0) step 6000", "DDPM (ddim, from_x1, clip 1.0) step 6000",
-        "DDPM (ddpm, clip 1.0) step 6000", "DDPM (ddim, raw, clip none) step 6000",
-        "DDPM (ddim, from_x1, clip 1.0) step 2000"}
+        "DDPM (ddim, clip 1.0, raw) step 6000", "DDPM (ddim, clip 1.0, from_x1) step 6000",
+        "DDPM (ddpm, clip 1.0) step 6000", "DDPM (ddim, clip none, raw) step 6000",
+        "DDPM (ddim, clip 1.0, from_x1) step 2000"}
+    # a time grid is its own series too (two grids never share a curve)
+    grid = dict(row(1.0, "raw", 10.0), time_grid="snr-cosine:200")
+    assert series(grid) != series(row(1.0, "raw", 10.0)) and "grid snr-cosine:200" in series_label(series(grid))
     # each convention, clipping and step is its own cell: none is dropped as another one's extra seed
     assert len(lowest_seed(rows)) == len(rows)
     assert all(p.stat().st_size > 0 for p in plot_sweep(rows, tmp_path / "sweep", "fid"))

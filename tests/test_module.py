@@ -10,7 +10,7 @@ from gf.diffusion import DiffusionModule
 from gf.module import GuidedFlowModule, unpack_batch
 from gf.nets import MLPVelocityNet
 from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler
-from gf.solvers import Known
+from gf.sampling.ode import Known
 
 
 def small_net():
@@ -93,12 +93,12 @@ def test_python_made_module_records_its_parts(tmp_path):
     assert isinstance(m2.scheduler, VPScheduler) and m2.scheduler.beta_max == 10.0 and m2.p_uncond == 0.1
 
 
-@pytest.mark.parametrize("cls,kwargs", [(GuidedFlowModule, {"sample_solver": "ancestral", "sample_temperature": 0.5}),
-                                         (DiffusionModule, {"sample_solver": "ddpm", "temperature": 0.5})])
-def test_sampling_temperature_default_is_in_the_checkpoint(tmp_path, cls, kwargs):
+@pytest.mark.parametrize("cls,sampling", [(GuidedFlowModule, {"solver": "ancestral", "temperature": 0.5}),
+                                           (DiffusionModule, {"solver": "ddpm", "temperature": 0.5})])
+def test_sampling_temperature_default_is_in_the_checkpoint(tmp_path, cls, sampling):
     """The module's default temperature reaches its default spec and survives a checkpoint; a call still overrides
     it; a bad one fails at construction, naming the option."""
-    m = cls(small_net(), data_shape=[2], **kwargs)
+    m = cls(small_net(), data_shape=[2], sampling=sampling)
     assert m.default_spec().temperature == 0.5 and m.resolve_spec(temperature=1.0).temperature == 1.0
     trainer = Trainer(max_steps=1, logger=False, enable_progress_bar=False, enable_checkpointing=False,
                       enable_model_summary=False, accelerator="cpu", limit_val_batches=0)
@@ -106,11 +106,12 @@ def test_sampling_temperature_default_is_in_the_checkpoint(tmp_path, cls, kwargs
     trainer.save_checkpoint(tmp_path / "m.ckpt")
     assert GuidedFlowModule.load_from_checkpoint(tmp_path / "m.ckpt").default_spec().temperature == 0.5
     assert GuidedFlowModule(small_net()).default_spec().temperature == 1.0  # the exact sampler unless asked
-    (option,) = [k for k in kwargs if "temperature" in k]
-    with pytest.raises(ValueError, match=f"{cls.__name__} {option}: temperature must be a finite number >= 0"):
-        cls(small_net(), **{**kwargs, option: -1.0})
+    with pytest.raises(ValueError, match=f"{cls.__name__} sampling.temperature: temperature must be a finite number "
+                                         f">= 0, got -1.0"):
+        cls(small_net(), sampling={**sampling, "temperature": -1.0})
     ckpt = torch.load(tmp_path / "m.ckpt", weights_only=False)  # a checkpoint from before the option: T = 1
-    ckpt["hyper_parameters"] = {k: v for k, v in ckpt["hyper_parameters"].items() if "temperature" not in k}
+    hp = ckpt["hyper_parameters"]
+    hp["sampling"] = {k: v for k, v in hp["sampling"].items() if k != "temperature"}
     torch.save(ckpt, tmp_path / "old.ckpt")
     assert GuidedFlowModule.load_from_checkpoint(tmp_path / "old.ckpt").default_spec().temperature == 1.0
 
@@ -141,8 +142,8 @@ def test_sample_errors_are_clear():
 def test_diffusion_module_checks_and_samplers():
     with pytest.raises(ValueError, match="alpha_0 > 0"):
         DiffusionModule(small_net(), scheduler=CondOTScheduler())
-    with pytest.raises(ValueError, match="sample_solver"):
-        DiffusionModule(small_net(), sample_solver="plms")
+    with pytest.raises(ValueError, match="DiffusionModule sampling.solver: unknown solver 'plms'"):
+        DiffusionModule(small_net(), sampling={"solver": "plms"})
     m = DiffusionModule(small_net(), data_shape=[2])
     y = torch.tensor([0, 1, 2])
     for solver, nfe in [("ddpm", 7), ("ddim", 7), ("euler", 7), ("heun", 14)]:
@@ -199,7 +200,7 @@ def test_sample_with_grid_and_trajectory(cls, solver):
 
 
 def test_sweep_follows_module_dtype_and_reports_adaptive_nfe():
-    from gf.sampling import sample_sweep
+    from gf.evaluation.sweep import sample_sweep
 
     m = GuidedFlowModule(small_net(), data_shape=[2]).double()
     res = sample_sweep(m, [1.0, 2.0], torch.arange(3).repeat(4), solver="dopri5", batch_size=5)
@@ -208,8 +209,9 @@ def test_sweep_follows_module_dtype_and_reports_adaptive_nfe():
 
 
 def test_ddim_eps_conventions():
-    with pytest.raises(ValueError, match="ddim_eps"):
-        DiffusionModule(small_net(), ddim_eps="clip")
+    with pytest.raises(ValueError, match="DiffusionModule sampling.ddim_eps: ddim_eps must be one of raw, from_x1, "
+                                         "got 'clip'"):
+        DiffusionModule(small_net(), sampling={"ddim_eps": "clip"})
     torch.manual_seed(0)
     net = small_net()
     for p in net.parameters():
@@ -218,7 +220,7 @@ def test_ddim_eps_conventions():
     out = {}
     for clip in (None, 0.5):
         for mode in ("raw", "from_x1"):
-            m = DiffusionModule(net, data_shape=[2], clip_x1=clip, ddim_eps=mode)
+            m = DiffusionModule(net, data_shape=[2], sampling={"clip_x1": clip, "ddim_eps": mode})
             out[clip, mode] = m.sample(cond=y, x0=x0, steps=8, solver="ddim")
     torch.testing.assert_close(out[None, "raw"], out[None, "from_x1"])  # without clipping they are the same
     assert not torch.allclose(out[0.5, "raw"], out[0.5, "from_x1"])
@@ -227,11 +229,13 @@ def test_ddim_eps_conventions():
 
 def test_ddim_eps_default_is_adm_for_every_prediction():
     # raw (diffusers' DDIM) with clipping breaks guided sampling of a trained eps net (README, "DDIM's clipping")
-    assert DiffusionModule(small_net()).ddim_eps == "from_x1"
-    assert DiffusionModule(small_net(), prediction="v").ddim_eps == "from_x1"
-    assert DiffusionModule(small_net(), ddim_eps="raw").ddim_eps == "raw"
-    # the hyper-parameters (what a checkpoint rebuilds from) hold the resolved convention, not None
-    assert DiffusionModule(small_net()).hparams["ddim_eps"] == "from_x1"
+    assert DiffusionModule(small_net()).sampling.ddim_eps == "from_x1"
+    assert DiffusionModule(small_net(), prediction="v").default_spec().ddim_eps == "from_x1"
+    assert DiffusionModule(small_net(), sampling={"ddim_eps": "raw"}).sampling.ddim_eps == "raw"
+    # the hyper-parameters (what a checkpoint rebuilds from) hold the resolved convention, not the default's absence
+    assert DiffusionModule(small_net()).hparams["sampling"]["ddim_eps"] == "from_x1"
+    assert DiffusionModule(small_net(), sampling={"steps": 5}).hparams["sampling"] == {"steps": 5,
+                                                                                      "ddim_eps": "from_x1"}
 
 
 @pytest.mark.parametrize("ddim_eps, clip, expect", [
@@ -244,15 +248,19 @@ def test_sampling_options_travel_in_the_spec_not_on_the_module(ddim_eps, clip, e
     import argparse
 
     from gf.evaluation import sampling_specs
+    from gf.evaluation.arguments import add_sampler_arguments
 
-    m = DiffusionModule(small_net(), clip_x1=0.5, ddim_eps="raw", data_shape=[2])
-    args = argparse.Namespace(seed=0, precision=None, ddim_eps=ddim_eps, clip_x1=clip, solver=["ddim"], steps=[3],
-                              nfe=None, temperature=None, noise_std=None, sde_diffusion=None, sde_norm=None,
-                              sde_last_step=None)
+    m = DiffusionModule(small_net(), sampling={"clip_x1": 0.5, "ddim_eps": "raw"}, data_shape=[2])
+    parser = argparse.ArgumentParser()
+    add_sampler_arguments(parser, guidance_default=None)
+    argv = ["--solver", "ddim", "--steps", "3"] + (["--ddim-eps", ddim_eps] if ddim_eps is not None else []) \
+        + (["--clip-x1", str(clip)] if clip is not None else [])
+    args = parser.parse_args(argv)
+    args.seed, args.precision = 0, None
     (spec,) = sampling_specs(args, m)
     assert (spec.ddim_eps, spec.clip_x1) == expect
     m.sample(cond=torch.tensor([0, 1]), spec=spec)
-    assert (m.ddim_eps, m.clip_x1) == ("raw", 0.5)  # the module's defaults are untouched
+    assert (m.sampling.ddim_eps, m.sampling.clip_x1) == ("raw", 0.5)  # the module's defaults are untouched
     assert (m.default_spec().ddim_eps, m.default_spec().clip_x1) == ("raw", 0.5)
 
 
@@ -263,5 +271,5 @@ def test_a_flow_takes_the_path_samplers_options_too():
     y, x0 = torch.tensor([0, 1, 2]), torch.randn(3, 2)
     clipped = flow.sample(cond=y, x0=x0, spec=SampleSpec(solver="ddim", steps=4, clip_x1=0.05))
     assert clipped.abs().max() <= 0.05 + 1e-6  # the last ddim step is x1_hat, clipped
-    with pytest.raises(ValueError, match="ddim_eps must be 'raw'"):
+    with pytest.raises(ValueError, match="ddim_eps must be one of raw, from_x1, got 'clip'"):
         SampleSpec(solver="ddim", ddim_eps="clip")

@@ -90,38 +90,38 @@ class MyNet(VelocityNet):
 
 TASKS_PY = '''\
 """mypkg/tasks.py: gf evaluate --task mytask: the mean radius of samples for a given radius, per guidance weight."""
-import json
-from pathlib import Path
-
 import torch
 
-from gf.parsing import float_list, positive_int
-from gf.sampling import load_module
-from gf.tasks import Task
+from gf.evaluation.task import Cell, EvaluationTask
+from gf.parsing import positive_int
 
 
-class MyTask(Task):
+class MyTask(EvaluationTask):
     name = "mytask"
     description = "mean radius of the samples conditioned on --radius, for each guidance weight"
+    guidance_default = [1.0, 2.0]
+    columns = ["guidance", "nfe", "mean_radius", "reused"]
 
     @classmethod
-    def add_arguments(cls, parser):
-        parser.add_argument("--ckpt", required=True)
-        parser.add_argument("--guidance", type=float_list, default=[1.0, 2.0])
+    def add_task_arguments(cls, parser):
         parser.add_argument("--radius", type=float, default=1.0)
         parser.add_argument("--num-samples", type=positive_int, default=300)
-        parser.add_argument("--out", default="mytask.json")
 
-    def run(self, args):
-        module = load_module(args.ckpt, device="cpu")
-        n = args.num_samples
-        cond = {"label": torch.arange(3).repeat_interleave(n), "radius": torch.full((3 * n, 1), args.radius)}
+    def cells(self):
+        for specs in self.sweeps():  # each sampler setting under every --guidance weight
+            yield Cell(specs, {"radius": self.args.radius, "num_samples": self.args.num_samples})
+
+    def measure(self, cell):
+        if not self.ctx.is_main:  # one process samples; under torchrun the other ranks wait
+            return None
+        n, device = self.args.num_samples, self.model_device
+        cond = {"label": torch.arange(3, device=device).repeat_interleave(n),
+                "radius": torch.full((3 * n, 1), self.args.radius, device=device)}
         rows = []
-        for w in args.guidance:
-            x = module.sample(cond=cond, guidance=w, generator=torch.Generator().manual_seed(0))
-            rows.append({"guidance": w, "mean_radius": x.norm(dim=1).mean().item(), "nfe": module.last_nfe})
-        Path(args.out).write_text(json.dumps(rows))
-        print(json.dumps(rows))
+        for spec in cell.specs:  # the same starting noise for every weight
+            g = torch.Generator(device=device).manual_seed(spec.seed)
+            x = self.module.sample(cond=cond, spec=spec, generator=g)
+            rows.append({"mean_radius": x.norm(dim=1).mean().item(), "nfe": self.module.last_nfe})
         return rows
 '''
 
@@ -153,8 +153,7 @@ model:
       class_path: torch.optim.Adam
       init_args:
         lr: 0.001
-    sample_steps: 10
-    sample_solver: midpoint
+    sampling: {solver: midpoint, steps: 10}  # gf sample's default (a gf.sampling.SampleSpec's fields)
 data:
   class_path: mypkg.data.MyDataModule
   init_args:
@@ -244,7 +243,7 @@ def test_own_datamodule_trains_through_the_cli_and_task_plugins_run(tmp_path):
     assert ckpt["gf_data_shape"] == [2]
 
     # a task given as module:Class (no install needed)
-    gf("evaluate", "--task", "mypkg.tasks:MyTask", "--ckpt", last.parent, "--num-samples", 20, "--out", "a.json",
+    gf("evaluate", "--task", "mypkg.tasks:MyTask", "--ckpt", last.parent, "--num-samples", 20, "--out", "a",
        cwd=tmp_path, env_path=tmp_path)
     rows = json.loads((tmp_path / "a.json").read_text())
     assert [r["guidance"] for r in rows] == [1.0, 2.0] and all(r["nfe"] == 20 for r in rows)
@@ -253,7 +252,7 @@ def test_own_datamodule_trains_through_the_cli_and_task_plugins_run(tmp_path):
     # the same task through the gf.tasks entry point its (simulated) installation declares
     proc = gf("--help", cwd=tmp_path, env_path=tmp_path)
     assert "mytask" in proc.stdout
-    gf("evaluate", "--task", "mytask", "--ckpt", last, "--guidance", "3", "--num-samples", 20, "--out", "b.json",
+    gf("evaluate", "--task", "mytask", "--ckpt", last, "--guidance", "3", "--num-samples", 20, "--out", "b",
        cwd=tmp_path, env_path=tmp_path)
     assert [r["guidance"] for r in json.loads((tmp_path / "b.json").read_text())] == [3.0]
 

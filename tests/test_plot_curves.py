@@ -66,6 +66,6 @@ def test_rl_steps_line_per_ddim_convention(row, name):
     ({"solver": "midpoint"}, None), ({"solver": "ddim"}, None),  # a row from before ddim_eps was recorded
 ])
 def test_ddim_convention(row, conv):
-    from gf.results import ddim_convention
+    from gf.evaluation.table import ddim_convention
 
     assert ddim_convention(row) == conv

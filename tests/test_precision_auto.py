@@ -44,7 +44,7 @@ def test_trainer_auto_and_the_module_following_it(monkeypatch, tmp_path, native)
     assert module.sample_precision is None and module.default_spec().precision == "32"  # unset, no fit: fp32
     trainer.fit(module, datamodule=Toy2DMixtureDataModule(num_train=128, num_val=32, batch_size=32))
     # precision: auto -> the module samples with auto too, resolved per device (a GPU run evaluated on a CPU)
-    assert module.sample_precision == "auto" == module.hparams["sample_precision"]
+    assert module.sample_precision == "auto" == module.hparams["sampling"]["precision"] == module.sampling.precision
     assert module.default_spec().precision == ("bf16" if native else "32")
     trainer.save_checkpoint(tmp_path / "x.ckpt")
     ckpt = torch.load(tmp_path / "x.ckpt", weights_only=False)
@@ -62,7 +62,8 @@ def test_an_explicit_sample_precision_is_kept_and_an_explicit_trainer_is_followe
             module, datamodule=Toy2DMixtureDataModule(num_train=64, num_val=32, batch_size=32))
         return module.sample_precision
 
-    assert fit(GuidedFlowModule(small_net(), sample_precision="bf16"), "32-true") == "bf16"
+    assert fit(GuidedFlowModule(small_net(), sampling={"precision": "bf16"}), "32-true") == "bf16"
     assert fit(GuidedFlowModule(small_net()), "32-true") == "32"
-    with pytest.raises(ValueError, match="sample_precision must be one of 32, bf16, auto"):
-        GuidedFlowModule(small_net(), sample_precision="16")
+    with pytest.raises(ValueError, match="GuidedFlowModule sampling.precision: sample precision must be one of 32, "
+                                         "bf16, auto"):
+        GuidedFlowModule(small_net(), sampling={"precision": "16"})

@@ -94,9 +94,9 @@ def test_fit_then_evaluate(method, data, tmp_path):
         raw = np.array(r["raw_returns"], dtype=float)
         assert r["normalized_return_mean"] == pytest.approx(((raw + 20.272305) / (3234.3 + 20.272305)).mean(), abs=1e-3)
     if method == "diffusion":
-        assert {(r["solver"], r["temperature"]) for r in rows} == {("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None)}
+        assert {(r["solver"], r.get("temperature")) for r in rows} == {("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None)}
     else:
-        assert {(r["solver"], r["temperature"]) for r in rows} == {("euler", None), ("ancestral", 0.5), ("sde", 0.5)}
+        assert {(r["solver"], r.get("temperature")) for r in rows} == {("euler", None), ("ancestral", 0.5), ("sde", 0.5)}
         # the planner takes a time grid per call: here the DDPM baseline's noise levels on the flow's path
         grid_out = tmp_path / "grid"
         gf("evaluate", "--task", "rl", "--ckpt", run, "--episodes", 1, "--max-episode-steps", 5, "--steps", 2,
@@ -125,7 +125,7 @@ def test_evaluate_errors(data, tmp_path):
     gf("fit", "-c", tiny_config("flow", data, str(run), tmp_path), "--trainer.max_steps", 2, cwd=tmp_path)
     proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--solver", "euler", "--temperature", "0.5", "--episodes", 1,
               cwd=tmp_path, check=False)
-    assert proc.returncode != 0 and "--temperature is read by the ancestral, ddpm, sde sampler(s)" in proc.stderr
+    assert proc.returncode != 0 and "--temperature is read by the ancestral, sde sampler(s)" in proc.stderr
     proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--env", "NoSuchEnv-v0", "--episodes", 1, cwd=tmp_path,
               check=False)
     assert proc.returncode != 0 and "NoSuchEnv-v0" in proc.stderr

@@ -254,9 +254,10 @@ def test_evaluation_specs_and_their_errors():
     from tasks.rl.rollout import episode_seeds
 
     flow = sampling_specs(_args(), tiny())
-    assert [(s.solver, s.steps, s.fields()["temperature"]) for s in flow] == [("euler", 10, None)]
+    assert [(s.solver, s.steps, s.fields().get("temperature")) for s in flow] == [("euler", 10, None)]
+    assert flow[0].guidance == 1.5  # FlowPlanner's sampling default: euler, 10 steps, w 1.5
     diff = sampling_specs(_args(solver=["ddpm", "ddim", "sde"], temperature=[0.1, 0.5]), tiny("diffusion"))
-    assert {(s.solver, s.fields()["temperature"]) for s in diff} == {
+    assert {(s.solver, s.fields().get("temperature")) for s in diff} == {
         ("ddpm", 0.1), ("ddpm", 0.5), ("ddim", None), ("sde", 0.1), ("sde", 0.5)}
     assert all(s.temperature == 0.5 for s in sampling_specs(_args(solver=["ddpm"]), tiny("diffusion")))  # the module's
     with pytest.raises(ValueError, match="--temperature is read by"):

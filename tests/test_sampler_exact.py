@@ -6,7 +6,7 @@ import torch
 from gf.diffusion import DiffusionModule
 from gf.module import GuidedFlowModule
 from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler
-from gf.solvers import odeint
+from gf.sampling.ode import odeint
 from tests.gaussian import GaussianOracle, assert_matches_gaussian, reference_gaussian, start_noise
 
 N = 20000
@@ -52,7 +52,7 @@ def test_ddpm_low_temperature_shrinks_spread():
     mu, sigma = reference_gaussian(seed=8)
     net = GaussianOracle(sched, mu, sigma, predict="epsilon")
     x0 = start_noise(sched, mu, sigma, 4000, seed=9)
-    full = DiffusionModule(net, data_shape=[3], temperature=1.0).double()
-    cold = DiffusionModule(net, data_shape=[3], temperature=0.5).double()
+    full = DiffusionModule(net, data_shape=[3], sampling={"temperature": 1.0}).double()
+    cold = DiffusionModule(net, data_shape=[3], sampling={"temperature": 0.5}).double()
     xs = [m.sample(x0=x0, steps=200, generator=torch.Generator().manual_seed(0)) for m in (full, cold)]
     assert torch.trace(torch.cov(xs[1].T)) < 0.9 * torch.trace(torch.cov(xs[0].T))

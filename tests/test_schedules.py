@@ -8,7 +8,7 @@ import torch
 from gf.guidance import guided_velocity
 from gf.module import GuidedFlowModule
 from gf.parsing import guidance_list, guidance_value
-from gf.schedules import (
+from gf.guidance.schedules import (
     ConstantGuidance,
     IntervalGuidance,
     LinearGuidance,
@@ -141,16 +141,24 @@ def test_list_parsers():
             fn(bad)
 
 
-@pytest.mark.parametrize("text, expected", [("5", 5.0), ("0.5", 0.5), ("none", "none"), (" NONE ", "none")])
-def test_clip_value(text, expected):
-    from gf.parsing import clip_value
+def _clip_parser():
+    from gf.evaluation.arguments import add_sampler_arguments
 
-    assert clip_value(text) == expected
+    p = argparse.ArgumentParser()
+    p.error = lambda message: (_ for _ in ()).throw(ValueError(message))
+    add_sampler_arguments(p, guidance_default=None)
+    return p
+
+
+@pytest.mark.parametrize("text, expected", [("5", 5.0), ("0.5", 0.5), ("none", None), (" NONE ", None)])
+def test_clip_x1_option(text, expected):
+    from gf.evaluation.arguments import _given
+
+    args = _clip_parser().parse_args(["--clip-x1", text])
+    assert _given(args) == {"clip_x1": expected}
 
 
 @pytest.mark.parametrize("bad", ["0", "-1", "x", "nan"])
-def test_clip_value_errors(bad):
-    from gf.parsing import clip_value
-
-    with pytest.raises(argparse.ArgumentTypeError, match="positive number or 'none'"):
-        clip_value(bad)
+def test_clip_x1_option_errors(bad):
+    with pytest.raises(ValueError, match="clip_x1|expected a number"):
+        _clip_parser().parse_args(["--clip-x1", bad])

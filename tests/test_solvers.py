@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from gf.solvers import ADAPTIVE_METHODS, FIXED_STEP_SOLVERS, Known, nfe_of, odeint
+from gf.sampling.ode import ADAPTIVE_METHODS, FIXED_STEP_SOLVERS, Known, nfe_of, odeint
 
 LAM = torch.tensor([[-1.0, 2.0], [-2.0, -1.0]], dtype=torch.float64)  # a damped rotation
 

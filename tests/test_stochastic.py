@@ -2,7 +2,8 @@
 
 For Gaussian data ``N(mu, Sigma)`` the exact marginal field is known (:class:`tests.gaussian.GaussianOracle`) and
 every step of these samplers is affine in ``x`` plus scaled Gaussian noise, so the distribution of the samples is
-Gaussian with a mean and covariance that follow exactly from the steps (:func:`predicted_moments`). The tests check
+Gaussian with a mean and covariance that follow exactly from the steps (:func:`predicted_moments`, which runs the
+steps as written out in tests/path_reference.py, not gf's own). The tests check
 
 * the implementation against that prediction (samples of ``module.sample`` have the predicted mean and covariance),
 * at temperature 1, the prediction against the data: the error falls as the number of steps grows,
@@ -19,9 +20,10 @@ import torch
 from gf.diffusion import DiffusionModule
 from gf.evaluation import SampleSpec
 from gf.module import GuidedFlowModule
-from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler, expand_time
-from gf.solvers import Known
-from gf.stochastic import SDE_DIFFUSIONS, path_step
+from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler
+from gf.sampling.ode import Known
+from gf.sampling.sde import SDE_DIFFUSIONS
+from tests import path_reference as path_ref
 from tests.gaussian import GaussianOracle, reference_gaussian, start_noise
 
 pytestmark = pytest.mark.filterwarnings("ignore:cannot record constructor arguments")
@@ -35,21 +37,38 @@ def oracle_module(name: str, seed: int = 0) -> tuple[GuidedFlowModule, torch.Ten
     return GuidedFlowModule(GaussianOracle(sched, mu, sigma), scheduler=sched, data_shape=[3]).double(), mu, sigma
 
 
+def reference_step(spec: SampleSpec, x, d, ct: path_ref.Coeffs, cs: path_ref.Coeffs, h: float, z, last: bool):
+    """One step of ``spec``'s sampler as written out in tests/path_reference.py (not gf's step)."""
+    if spec.solver in ("ancestral", "ddpm"):
+        return path_ref.ancestral(x, d.x1, ct, cs, spec.temperature, z, last)
+    if spec.solver == "ddim":
+        return path_ref.ddim(d.x1, d.eps, cs)
+    if spec.solver == "sde":
+        return path_ref.sde(x, d.x1, d.eps, ct, h, spec.temperature, spec.sde_diffusion, spec.sde_norm, z, last,
+                       spec.sde_last_step)
+    raise KeyError(spec.solver)
+
+
+def coeffs(scheduler, t) -> path_ref.Coeffs:
+    c = scheduler(torch.as_tensor(t, dtype=torch.float64))
+    return path_ref.Coeffs(float(c.alpha_t), float(c.sigma_t), float(c.d_alpha_t), float(c.d_sigma_t))
+
+
 def predicted_moments(module, spec: SampleSpec, m0: torch.Tensor, s0: torch.Tensor):
-    """The exact mean and covariance after the sampler's steps, from its affine steps: ``x' = M x + c + g * z``."""
+    """The exact mean and covariance after the sampler's steps, from its affine steps ``x' = M x + c + g * z`` as
+    written out in tests/path_reference.py (on the model's exact predictions)."""
     d = m0.numel()
-    step = path_step(spec.solver, spec.temperature, spec.sde_diffusion, spec.sde_norm, spec.sde_last_step)
     denoise = module.denoiser(None, spec)
     grid = module.time_grid(spec, m0[None])
     basis = torch.cat([torch.zeros(1, d, dtype=m0.dtype), torch.eye(d, dtype=m0.dtype)])
     m, s = m0.clone(), s0.clone()
     for i in range(grid.numel() - 1):
         t, u = grid[i], grid[i + 1]
-        ct, cu = module.scheduler(expand_time(t, basis)), module.scheduler(expand_time(u, basis))
+        ct, cu = coeffs(module.scheduler, t), coeffs(module.scheduler, u)
         last = i == grid.numel() - 2
 
         def run(x, noise):
-            return step.step(denoise(t, x), x, ct, cu, u - t, last, lambda: noise)
+            return reference_step(spec, x, denoise(t, x), ct, cu, float(u - t), noise, last)
 
         out = run(basis, torch.zeros_like(basis))
         c, M = out[0], (out[1:] - out[0]).T
@@ -134,7 +153,7 @@ def test_ancestral_on_a_vp_flow_is_the_ddpm_sampler(temperature):
     mu, sigma = reference_gaussian(seed=4)
     sched = VPScheduler()
     ddpm = DiffusionModule(GaussianOracle(sched, mu, sigma, predict="epsilon"), data_shape=[3],
-                           temperature=temperature).double()
+                           sampling={"temperature": temperature}).double()
     x0 = start_noise(sched, mu, sigma, 64, seed=5)
     grid = torch.linspace(0, 1, 31, dtype=torch.float64)
     ref = _reference_ddpm(ddpm, x0, grid, temperature, torch.Generator().manual_seed(6))
@@ -197,7 +216,7 @@ def test_v_prediction_on_a_path_with_alpha_0_zero_samples_as_the_flow(sched, sol
     exact velocity in another parametrisation, so every sampler, the ODE ones included, gives the flow's samples."""
     mu, sigma = reference_gaussian(seed=11)
     vnet = DiffusionModule(GaussianOracle(sched, mu, sigma, predict="v"), scheduler=sched, prediction="v",
-                           data_shape=[3], clip_x1=None).double()
+                           data_shape=[3], sampling={"clip_x1": None}).double()
     flow = GuidedFlowModule(GaussianOracle(sched, mu, sigma), scheduler=sched, data_shape=[3]).double()
     x0 = start_noise(sched, mu, sigma, 128, seed=12)
     spec = SampleSpec(solver=solver, steps=8, guidance=0.0, temperature=0.5)
@@ -207,3 +226,20 @@ def test_v_prediction_on_a_path_with_alpha_0_zero_samples_as_the_flow(sched, sol
     torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="prediction='v' is defined there"):
         DiffusionModule(GaussianOracle(sched, mu, sigma, predict="epsilon"), scheduler=sched, data_shape=[3])
+
+
+@pytest.mark.parametrize("solver", ["euler", "midpoint", "ancestral", "ddim", "sde"])
+@pytest.mark.parametrize("sched", [CondOTScheduler(), CosineScheduler()], ids=["ot", "cs"])
+def test_x1_prediction_on_a_flow_path_samples_as_the_flow(sched, solver):
+    """Data prediction on FM-OT / FM-CS: the exact E[x1 | x_t] gives the exact velocity through
+    u = d_alpha x1_hat + d_sigma (x - alpha x1_hat) / sigma, so every sampler gives the velocity flow's samples."""
+    mu, sigma = reference_gaussian(seed=21)
+    xnet = DiffusionModule(GaussianOracle(sched, mu, sigma, predict="x1"), scheduler=sched, prediction="x1",
+                           data_shape=[3], sampling={"clip_x1": None}, ode_t_max=1.0).double()
+    flow = GuidedFlowModule(GaussianOracle(sched, mu, sigma), scheduler=sched, data_shape=[3]).double()
+    x0 = start_noise(sched, mu, sigma, 128, seed=22)
+    spec = SampleSpec(solver=solver, steps=8, guidance=0.0, temperature=0.5)
+    got = xnet.sample(x0=x0, spec=spec, generator=torch.Generator().manual_seed(23))
+    want = flow.sample(x0=x0, spec=spec, generator=torch.Generator().manual_seed(23))
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)

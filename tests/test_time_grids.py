@@ -1,4 +1,4 @@
-"""Time grids of fixed-step sampling (gf.time_grids): the sway formula, and solves on them for Gaussian data."""
+"""Time grids of fixed-step sampling (gf.sampling.time_grids): the sway formula, and solves on them for Gaussian data."""
 
 import math
 
@@ -10,7 +10,7 @@ from gf.evaluation import SampleSpec
 from gf.module import GuidedFlowModule
 from gf.nets import MLPVelocityNet
 from gf.paths import CondOTScheduler, CosineDiffusionScheduler, CosineScheduler, VPScheduler
-from gf.time_grids import SNRMatchedGrid, SwayGrid, UniformGrid, parse_time_grid, time_grid_label
+from gf.sampling.time_grids import SNRMatchedGrid, SwayGrid, UniformGrid, parse_time_grid, time_grid_label
 from tests.gaussian import GaussianOracle, assert_matches_gaussian, reference_gaussian, start_noise
 
 pytestmark = pytest.mark.filterwarnings("ignore:cannot record constructor arguments")
@@ -88,11 +88,11 @@ def test_grids_converge_to_the_gaussian_as_steps_grow(sched, grid, solver):
 
 
 def test_the_module_default_travels_in_its_spec_and_a_discrete_ddpm_refuses_a_sway():
-    module = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=2, width=8, depth=1), sample_time_grid="sway")
+    module = GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=2, width=8, depth=1), sampling={"time_grid": "sway"})
     assert module.default_spec().time_grid == "sway:-1"
-    assert module.hparams.sample_time_grid == "sway"
-    with pytest.raises(ValueError, match="sample_time_grid"):
-        GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=2, width=8, depth=1), sample_time_grid="sway:5")
+    assert module.hparams.sampling == {"time_grid": "sway"}
+    with pytest.raises(ValueError, match="GuidedFlowModule sampling.time_grid: "):
+        GuidedFlowModule(MLPVelocityNet(dim=2, num_classes=2, width=8, depth=1), sampling={"time_grid": "sway:5"})
     ddpm = DiffusionModule(MLPVelocityNet(dim=2, num_classes=2, width=8, depth=1),
                            scheduler=CosineDiffusionScheduler(num_timesteps=50), data_shape=[2])
     with pytest.raises(ValueError, match="trained knots"):
@@ -133,7 +133,7 @@ def test_a_flow_on_the_snr_grid_samples_as_the_ddpm(flow_solver, ddpm_solver, st
     mu, sigma = reference_gaussian(seed=3)
     ddpm_sched, ot = CosineDiffusionScheduler(200), CondOTScheduler()
     ddpm = DiffusionModule(GaussianOracle(ddpm_sched, mu, sigma, predict="epsilon"), scheduler=ddpm_sched,
-                           prediction="epsilon", data_shape=[3], clip_x1=None).double()
+                           prediction="epsilon", data_shape=[3], sampling={"clip_x1": None}).double()
     flow = GuidedFlowModule(GaussianOracle(ot, mu, sigma), scheduler=ot, data_shape=[3]).double()
     x0 = torch.randn(256, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
     spec = SampleSpec(solver=ddpm_solver, steps=steps, guidance=0.0, temperature=0.5)

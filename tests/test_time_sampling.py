@@ -1,4 +1,4 @@
-"""Training-time distributions and the v loss weighting (gf.time_sampling)."""
+"""Training-time distributions and the v loss weighting (gf.training.time_sampling)."""
 
 import pytest
 import torch
@@ -6,7 +6,7 @@ import torch
 from gf.module import GuidedFlowModule
 from gf.nets import MLPVelocityNet
 from gf.paths import CondOTScheduler, CosineScheduler, VPScheduler, cosine_alpha_bars
-from gf.time_sampling import loss_weight, parse_time_sampler
+from gf.training.time_sampling import loss_weight, parse_time_sampler
 
 SCHEDULERS = [CondOTScheduler(), CosineScheduler(), VPScheduler()]
 
@@ -75,3 +75,43 @@ def test_weighted_loss_of_a_module():
     a = plain.loss(x1, y, generator=torch.Generator().manual_seed(1))
     b = weighted.loss(x1, y, generator=torch.Generator().manual_seed(1))
     assert torch.isfinite(b) and not torch.allclose(a, b)
+
+
+@pytest.mark.parametrize("path", ["ot", "cs"])
+def test_loss_weighting_alone_weights_each_squared_error_by_its_hand_written_weight(path):
+    """Only ``loss_weighting`` differs (same net, batch, generator, train_time): with "v" the loss is the mean of
+    the per-sample squared velocity errors times (alpha^2 + sigma^2) / (d_alpha sigma - alpha d_sigma)^2, which is
+    t^2 + (1 - t)^2 on FM-OT and the constant 4 / pi^2 on FM-CS; with "none" it is their plain mean."""
+    import math
+
+    sched = {"ot": CondOTScheduler(), "cs": CosineScheduler()}[path]
+    torch.manual_seed(0)
+    net = MLPVelocityNet(dim=2, num_classes=3, width=8, depth=1).double()
+    seen = []
+    net.register_forward_hook(lambda mod, args, out: seen.append((args[0], args[1], out)))
+    x1, y = torch.randn(64, 2, dtype=torch.float64), torch.randint(0, 3, (64,))
+    losses = {}
+    for weighting in ("none", "v"):
+        module = GuidedFlowModule(net, scheduler=sched, loss_weighting=weighting)
+        losses[weighting] = module.loss(x1, y, generator=torch.Generator().manual_seed(1))
+    # the draws, by hand: t ~ U[0, 1] then x0 ~ N(0, I) from the generator (the net's inputs confirm them)
+    g = torch.Generator().manual_seed(1)
+    t = torch.rand(64, generator=g, dtype=torch.float64)
+    x0 = torch.randn(64, 2, generator=g, dtype=torch.float64)
+    if path == "ot":
+        alpha, sigma, d_alpha, d_sigma = t, 1 - t, torch.ones_like(t), -torch.ones_like(t)
+        weight = t**2 + (1 - t) ** 2
+    else:
+        alpha, sigma = torch.sin(math.pi * t / 2), torch.cos(math.pi * t / 2)
+        d_alpha, d_sigma = math.pi / 2 * sigma, -math.pi / 2 * alpha
+        weight = torch.full_like(t, 4 / math.pi**2)
+    x_t, u = alpha[:, None] * x1 + sigma[:, None] * x0, d_alpha[:, None] * x1 + d_sigma[:, None] * x0
+    assert len(seen) == 2
+    for t_seen, x_seen, _ in seen:
+        torch.testing.assert_close(t_seen.reshape(-1), t)
+        torch.testing.assert_close(x_seen, x_t)
+    torch.testing.assert_close(seen[0][2], seen[1][2])  # one prediction: the same null-condition draw too
+    err = ((seen[0][2] - u) ** 2)
+    torch.testing.assert_close(losses["none"], err.mean(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(losses["v"], (weight[:, None] * err).mean(), rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(losses["v"], losses["none"])

@@ -29,7 +29,7 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "tts" / "espeak_cpu.yaml"
 SR = 16000
-GUIDANCE = [1.0, 2.0, "interval:2:0.2:0.8"]  # a schedule (gf.schedules) too: its rows keep the spec
+GUIDANCE = [1.0, 2.0, "interval:2:0.2:0.8"]  # a schedule (gf.guidance.schedules) too: its rows keep the spec
 
 
 def _tag(w) -> str:
@@ -209,7 +209,7 @@ def test_evaluate_texts_file(run, tmp_path):
     main(["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", "text-only", "--texts", str(texts),
           "--guidance", "1,interval:2:0.2:0.8", "--nfe", "4", "--solver", "midpoint", "--out", str(out)])
     rows = json.loads((tmp_path / "texts.json").read_text())
-    assert [r["w"] for r in rows] == [1.0, "interval:2:0.2:0.8"]  # a schedule (gf.schedules) is a guidance too
+    assert [r["w"] for r in rows] == [1.0, "interval:2:0.2:0.8"]  # a schedule (gf.guidance.schedules) is a guidance too
     assert all(r["n"] == 2 and r["nfe"] == 4 and r["wer"] >= 0 for r in rows)
     assert all(r["floor"] is None for r in rows)  # no ground truth for new sentences
     for w in ("w1", "winterval_2_0.2_0.8"):
@@ -226,11 +226,33 @@ def test_evaluate_stochastic_samplers_and_time_grids(run, tmp_path):
           "--solver", "euler,ancestral,sde", "--temperature", "0.5", "--nfe", "4", "--time-grid", "uniform,sway:-1",
           "--num-utterances", "2", "--no-progress", "--out", str(out)])
     rows = json.loads((tmp_path / "stoch.json").read_text())
-    got = {(r["solver"], r.get("time_grid", "uniform"), r["temperature"]) for r in rows}
+    got = {(r["solver"], r.get("time_grid", "uniform"), r.get("temperature")) for r in rows}
     assert got == {(s, g, None if s == "euler" else 0.5) for s in ("euler", "ancestral", "sde")
                    for g in ("uniform", "sway:-1")}
     assert all(r["nfe"] == 4 for r in rows)
     assert (tmp_path / "stoch_audio" / "ancestral4_T0.5_sway-1_w2" / "0000.wav").is_file()
+
+
+def test_evaluate_keys_the_data_by_content(run, corpus, tmp_path):
+    """``--resume`` follows what the rows are made of, not where it lies: a copy of the manifest (another path, the
+    same bytes) reuses the row; an edited manifest and another ``--textgrid-dir`` are other cells."""
+    manifest, _ = corpus
+    out = tmp_path / "keys"
+    args = ["evaluate", "--task", "tts", "--ckpt", str(run), "--mode", "text-only", "--guidance", "2", "--nfe", "2",
+            "--solver", "midpoint", "--num-utterances", "1", "--no-progress", "--out", str(out), "--resume"]
+    copy = manifest.with_name("manifest_copy.jsonl")  # next to it: the audio paths resolve alike
+    copy.write_bytes(manifest.read_bytes())
+    main(args + ["--manifest", str(manifest)])
+    main(args + ["--manifest", str(copy)])
+    rows = json.loads((tmp_path / "keys.json").read_text())
+    assert len(rows) == 1 and rows[0]["manifest"] == str(manifest) and len(rows[0]["manifest_sha256"]) == 64
+    assert rows[0]["vocoder"] == "griffinlim:64" and "utterances" not in rows[0]  # keyed, not written
+    copy.write_bytes(manifest.read_bytes() + b"\n")  # another byte, the same utterances: another manifest
+    main(args + ["--manifest", str(copy)])
+    main(args + ["--manifest", str(copy), "--textgrid-dir", str(tmp_path)])
+    rows = json.loads((tmp_path / "keys.json").read_text())
+    assert len(rows) == 3 and len({r["manifest_sha256"] for r in rows}) == 2
+    assert [r["textgrid_dir"] for r in rows][-1] == str(tmp_path)
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -256,7 +278,7 @@ def test_evaluate_missing_checkpoint(tmp_path, capsys):
 @pytest.mark.parametrize("text", ["Hello there, how are you?",
                                   "Hello there, how are you? I hope the weather stays fine for our long walk."])
 def test_sample_text(run, tmp_path, text):
-    from gf.sampling import load_module
+    from gf.evaluation.sweep import load_module
     from tasks.tts.espeak import phonemize
 
     out = tmp_path / "hello.wav"

@@ -310,3 +310,23 @@ def test_the_judge_leaves_torch_threads_as_they_were():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_vocoder_file_is_keyed_by_its_content(tmp_path, frontend):
+    """The TTS key names Griffin-Lim by its iterations and a vocoder file by the SHA-256 of its bytes: a moved copy
+    is the same vocoder, an edited file another (the hash is cached per path, size and modification time)."""
+    import hashlib
+    import os
+
+    from tasks.tts.evaluate import vocoder_identity
+
+    assert vocoder_identity("griffinlim", GriffinLimVocoder(frontend)) == "griffinlim:64"
+    assert vocoder_identity("griffinlim:8", GriffinLimVocoder(frontend, n_iter=8)) == "griffinlim:8"
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    a.write_bytes(b"weights")
+    b.write_bytes(b"weights")
+    ident = vocoder_identity(str(a), object())
+    assert ident == f"sha256:{hashlib.sha256(b'weights').hexdigest()}" == vocoder_identity(str(b), object())
+    a.write_bytes(b"Weights")
+    os.utime(a, ns=(1, 1))  # a changed file is read again even with an old time stamp (its size or time changed)
+    assert vocoder_identity(str(a), object()) == f"sha256:{hashlib.sha256(b'Weights').hexdigest()}"

@@ -49,9 +49,10 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
         model_head = """  class_path: tasks.rl.module.FlowPlanner
   init_args:
     scheduler: null  # FM-OT: alpha_t = t, sigma_t = 1 - t"""
-        sampler = """    sample_guidance: 1.5
-    sample_steps: 10
-    sample_solver: euler"""
+        sampler = """    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+      solver: euler
+      steps: 10
+      guidance: 1.5"""
         roll_solver, roll_steps, roll_w = "euler", 10, 1.5
     else:
         prediction = "v  # v-prediction (Salimans & Ho 2022)" if method == "diffusion_v" else "epsilon"
@@ -61,16 +62,17 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
       class_path: gf.paths.CosineDiffusionScheduler  # Nichol & Dhariwal, as Decision Diffuser
       init_args:
         num_timesteps: 200
-    prediction: {prediction}
-    temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
-    # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
-    # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha multiplies
-    # the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized (|x| <= 12 in
-    # hopper-medium); 5 keeps all but the rarest values (results/README.md, "Offline RL").
-    clip_x1: 5.0"""
-        sampler = """    sample_guidance: 2.0
-    sample_steps: 200
-    sample_solver: ddpm"""
+    prediction: {prediction}"""
+        sampler = """    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+      solver: ddpm
+      steps: 200
+      guidance: 2.0
+      temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
+      # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
+      # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha
+      # multiplies the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized
+      # (|x| <= 12 in hopper-medium); 5 keeps all but the rarest values (results/README.md, "Offline RL").
+      clip_x1: 5.0"""
         roll_solver, roll_steps, roll_w = "ddpm", (20 if cpu else 200), 2.0
     what = {"flow": "guided flow (FM-OT)", "diffusion": "Decision Diffuser baseline (DDPM, cosine, 200 steps)",
             "diffusion_v": "Decision Diffuser baseline with v-prediction (DDPM-v, cosine, 200 steps)"}[method]
@@ -97,7 +99,7 @@ trainer:
       save_dir: ${{...default_root_dir}}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.995  # updated every 10 steps (app:expr_details)
         update_every_n_steps: 10

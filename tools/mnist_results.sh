@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The MNIST-5k results (results/README.md "MNIST-5k results"). Train first (checkpoints every 500 steps are kept):
+# The MNIST-5k results (results/README.md "Images", details in results/notes/image.md). Train first (checkpoints every 500 steps are kept):
 #   for m in fmot fmcs ddpm; do .venv/bin/gf fit -c configs/mnist_$m.yaml; done
 #   .venv/bin/gf fit -c configs/mnist_ddpm.yaml --model.init_args.prediction v --trainer.default_root_dir runs/mnist_ddpm_v
-# (the tables in results/README.md were made with the configs' earlier U-Net: add
+# (the tables in results/README.md and results/notes/image.md were made with the configs' earlier U-Net: add
 #  --model.init_args.net.init_args.num_res_blocks 2 --model.init_args.net.init_args.dropout 0.1 to every fit)
 # then
 #   bash tools/mnist_results.sh curves     # domain FD + class agreement vs training step, w in {1,2}, NFE 20
@@ -20,7 +20,7 @@
 #   VARIANT=res1_nodrop bash tools/mnist_results.sh mainjob  # train a lighter main job (bench/main_job.py's VARIANTS), time
 #                                          # it, and score it: domain FD + agreement, w in {1,2}, NFE 20, sample seeds 0-2
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
-# the cells already computed (delete the .json to recompute). Outputs go to results/.
+# the cells already computed (delete the .json to recompute). Outputs go to results/image/.
 set -euo pipefail
 shopt -s inherit_errexit  # a failing $(at_step ...) stops the script (checkpoint paths are assigned before use)
 cd "$(dirname "$0")/.."
@@ -61,9 +61,9 @@ case "${1:-sweep}" in
     [ -n "$CK" ] || { echo "mnist_results.sh curves: no step=N checkpoints in $RUNS/mnist_*/checkpoints" >&2; exit 1; }
     $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance 1,2 --nfe 20 \
       --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
-      --out results/mnist_curves --resume
-    $PY tools/plot_curves.py --rows results/mnist_curves.json --metric fd agreement --log \
-      --out results/mnist_curves.png
+      --out results/image/mnist_curves --resume
+    $PY tools/plot_curves.py --rows results/image/mnist_curves.json --metric fd agreement --log \
+      --out results/image/mnist_curves.png
     ;;
   ddimeps)
     # DDPM-eps's DDIM at STEPS (default 6000) with ADM's convention (from_x1, the default) and with no clipping of
@@ -72,31 +72,31 @@ case "${1:-sweep}" in
     [ -n "$CK" ] || { echo "mnist_results.sh ddimeps: no DDPM checkpoint at steps ${STEPS:-6000}" >&2; exit 1; }
     for opt in "--ddim-eps from_x1" "--clip-x1 none"; do
       $GF evaluate --task image --ckpt "$CK" $opt --guidance 1,2 --nfe 20 --num-samples "${NUM_SAMPLES:-500}" \
-        --metrics fd,agreement --classifier "$CLF" --out results/mnist_ddim_eps --resume
+        --metrics fd,agreement --classifier "$CLF" --out results/image/mnist_ddim_eps --resume
     done
     ;;
   probe)
     CK=$(STEPS=${STEPS:-1000 2000} steps_ckpts ddpm "")
-    $PY bench/eps_dc_probe.py --ckpt "$CK" --out results/eps_dc_probe
+    $PY bench/eps_dc_probe.py --ckpt "$CK" --out results/image/eps_dc_probe
     ;;
   crosscheck)
     S=${XSTEPS:-1000}
     CK=$(at_step ddpm "$S")
     $PY bench/diffusers_crosscheck.py --steps "$S" --gf-ckpt "$CK" \
-      --out results/diffusers_crosscheck
+      --out results/image/diffusers_crosscheck
     ;;
   sweep)
     A=$(final fmot) B=$(final fmcs) C=$(final ddpm)
     $GF evaluate --task image --ckpt "$A,$B,$C@ddim+ddpm" --solver midpoint \
       --guidance 1,1.5,2,3 --nfe 10,20,50 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement \
-      --classifier "$CLF" --out results/mnist_sweep --resume
+      --classifier "$CLF" --out results/image/mnist_sweep --resume
     ;;
   schedules)
     A=$(final fmot) B=$(final ddpm_v)
     $GF evaluate --task image --ckpt "$A,$B@ddim" --solver midpoint \
       --guidance "${SCHEDULES:-1,1.5,2,3,interval:2:0.2:0.8,interval:3:0.2:0.8}" \
       --nfe 10,20 --num-samples "${NUM_SAMPLES:-500}" --metrics fd,agreement --classifier "$CLF" \
-      --out results/mnist_schedules --resume
+      --out results/image/mnist_schedules --resume
     ;;
   fid)
     # one evaluate call per weight, so that --resume keeps each (checkpoint, w) cell on its own; sampled in
@@ -105,7 +105,7 @@ case "${1:-sweep}" in
     for w in ${FID_GUIDANCE:-1 1.5}; do
       $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance "$w" --nfe 20 --num-samples 4500 \
         --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
-        --out results/mnist_fid4500 --resume
+        --out results/image/mnist_fid4500 --resume
     done
     ;;
   fidsweep)
@@ -114,7 +114,7 @@ case "${1:-sweep}" in
     for w in ${FID_GUIDANCE:-1 1.5 2}; do
       $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance "$w" --nfe 20 --num-samples 1000 \
         --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
-        --out results/mnist_fid1000 --resume
+        --out results/image/mnist_fid1000 --resume
     done
     ;;
   fidschedules)
@@ -124,7 +124,7 @@ case "${1:-sweep}" in
     for w in ${SCHEDULES:-1 1.5 2 interval:2:0.2:0.8 interval:3:0.2:0.8}; do
       $GF evaluate --task image --ckpt "$CK" --solver midpoint --guidance "$w" --nfe 10,20 --num-samples 1000 \
         --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --precision "${FID_PRECISION:-bf16}" \
-        --out results/mnist_fid1000 --resume
+        --out results/image/mnist_fid1000 --resume
     done
     ;;
   fidnoise)
@@ -137,19 +137,19 @@ case "${1:-sweep}" in
     for seed in 0 1 2; do
       $GF evaluate --task image --ckpt "$CK" --solver "$sv" --guidance "${FID_W:-1}" --nfe 20 \
         --num-samples "$n" --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" --seed "$seed" \
-        --precision "${FID_PRECISION:-bf16}" --out "results/mnist_fid$n" --resume
+        --precision "${FID_PRECISION:-bf16}" --out "results/image/mnist_fid$n" --resume
     done
     ;;
   samplers)
     CK=${CKPT:-$(final fmot)}
     $GF evaluate --task image --ckpt "$CK" --solver midpoint,ancestral,sde --guidance 1,2 --nfe 10,20 \
       --num-samples 1000 --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF" \
-      --precision "${FID_PRECISION:-bf16}" --out results/mnist_fid1000_samplers --resume
+      --precision "${FID_PRECISION:-bf16}" --out results/image/mnist_fid1000_samplers --resume
     ;;
   mainjob)
     # the main job with one of bench/main_job.py's U-Net VARIANTS (res1_nodrop is the shipped net, res2_drop the
     # results tables' one): gf fit's wall time goes to runs/mnist_fmot_$VARIANT/fit_seconds.txt, the score to
-    # results/mnist_mainjob
+    # results/image/mnist_mainjob
     v=${VARIANT:?set VARIANT, e.g. VARIANT=res1_nodrop (bench/main_job.py VARIANTS)}
     d=$RUNS/mnist_fmot_$v
     mapfile -t over < <($PY -c "import sys; sys.path.insert(0, '.'); from bench.main_job import VARIANTS
@@ -164,7 +164,7 @@ for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'
     for seed in 0 1 2; do
       $GF evaluate --task image --ckpt "$(ls "$d"/checkpoints/*-step=2000.ckpt | head -n 1)" --solver midpoint \
         --guidance 1,2 --nfe 20 --num-samples 500 --metrics fd,agreement --classifier "$CLF" --seed "$seed" \
-        --out results/mnist_mainjob --resume
+        --out results/image/mnist_mainjob --resume
     done
     ;;
   *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise|samplers|mainjob" >&2; exit 2 ;;

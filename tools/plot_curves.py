@@ -5,7 +5,7 @@ Reads ``{rows}.json``, takes each row's training step from its ``step`` (the che
 vs step, one line per method x solver (x DDIM convention) x guidance.
 Writes the PNG and prints the table it plotted (method, step, guidance, metric).
 
-    python tools/plot_curves.py --rows results/mnist_curves.json --metric fd --out results/mnist_curves.png
+    python tools/plot_curves.py --rows results/image/mnist_curves.json --metric fd --out results/image/mnist_curves.png
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from gf.results import ddim_convention  # noqa: E402  (torch-free)
+from gf.evaluation.table import ddim_convention  # noqa: E402  (torch-free)
 
 
 def step_of(row: dict) -> int:

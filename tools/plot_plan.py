@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from datamodules.d4rl import D4RLDataModule  # noqa: E402
 from gf.parsing import guidance_list  # noqa: E402
 from gf.plotting import _mpl  # noqa: E402
-from gf.sampling import load_module, resolve_checkpoint  # noqa: E402
+from gf.evaluation.sweep import load_module, resolve_checkpoint  # noqa: E402
 from tasks.rl.module import first_state_known  # noqa: E402
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gf.plotting import _mpl  # noqa: E402
-from gf.results import ddim_convention  # noqa: E402
+from gf.evaluation.table import ddim_convention  # noqa: E402
 
 
 def line_name(row: dict) -> str:

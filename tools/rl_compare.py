@@ -20,15 +20,18 @@ trains them); the checkpoint of training step ``--step`` (default 16000). Episod
 earlier checkpoint at the same path (a run re-trained elsewhere); ``select``, ``valtable`` and ``table`` read only the
 rows of the checkpoint that is there (:func:`run_rows`, by weights hash).
 
-Selection rule: for each method, sampler and K, the (w, T) with the highest validation return averaged over the
-training seeds (deterministic samplers have no T). A K that was not validated takes the setting of the nearest
-validated K (in log K). ``validate --time-grid G`` sweeps on grid ``G`` (:mod:`gf.time_grids`; ``snr-cosine:200`` is
-DDPM-v's own noise levels on the flow's path) into ``val_<G>/``, a side table: selection reads ``val/`` (the
-uniform grid, the paper's). Reported: per method and K, the sampler and setting chosen on validation, and its test
-return as mean +- standard error over the training seeds (each seed's return is its mean over the test episodes),
-with the plan time. The speedup at equal return is the smallest flow K whose mean test return reaches DDPM-v's best
-mean test return (over K), against that K of DDPM-v: the ratio of NFE per plan and of ms per plan; and the same
-against the K = 100 cell of each DDPM-v sampler (Decision Diffuser's step count), whichever K is DDPM-v's best.
+Selection (:mod:`gf.evaluation.selection`, keyed on every field of the spec but its seed): for each method, sampler
+and K, the setting with the highest validation return averaged over the training seeds, among those measured on
+every seed; the sampler per K is the best of those. A K that was not validated takes the setting of the nearest
+validated K (in log K). ``validate --time-grid G`` sweeps on grid ``G`` (:mod:`gf.sampling.time_grids`;
+``snr-cosine:200`` is DDPM-v's own noise levels on the flow's path) into ``val_<G>/``, a side table: selection
+reads ``val/``, which holds the uniform grid (the paper's) only (the grid is part of a setting, so rows of two grids
+never mix; the side folder keeps the other grid out of the choice). Reported: per method and K, the sampler and
+setting chosen on validation, and its test return as mean +- standard error over the training seeds (each seed's
+return is its mean over the test episodes), with the plan time. The speedup at equal return is the smallest flow K
+whose mean test return reaches DDPM-v's best mean test return (over K), against that K of DDPM-v: the ratio of NFE
+per plan and of ms per plan; and the same against the K = 100 cell of each DDPM-v sampler (Decision Diffuser's step
+count), whichever K is DDPM-v's best.
 """
 
 from __future__ import annotations
@@ -36,13 +39,15 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from gf.evaluation.selection import MissingCell, cells, nearest, report, weights_of  # noqa: E402
+from gf.evaluation.selection import select as choose  # noqa: E402
 
 #: method -> (run folder, its samplers: the deterministic one first)
 METHODS = {
@@ -58,6 +63,7 @@ GUIDANCE = [1.0, 1.5, 2.0, 2.5, 3.0]
 TEMPERATURES = [0.25, 0.5, 1.0]
 STOCHASTIC = ("ancestral", "ddpm", "sde")
 VAL_SEED, TEST_SEED = 1, 0
+METRIC = "normalized_return_mean"  # a row's mean over its episodes
 
 
 def run_dir(method: str, seed: int, runs: Path) -> Path:
@@ -90,19 +96,6 @@ def gf_evaluate(ckpt: Path, out: Path, *, seed: int, episodes: int, replan: int,
 
 def rows_of(path: Path) -> list[dict]:
     return json.loads(path.read_text()) if path.is_file() else []
-
-
-_WEIGHTS: dict[Path, str] = {}
-
-
-def weights_of(ckpt: Path) -> str:
-    """The ``weights_sha256`` that ``gf evaluate`` writes in the rows of ``ckpt``."""
-    if ckpt not in _WEIGHTS:
-        from gf.evaluation.provenance import provenance
-        from gf.sampling import load_module
-
-        _WEIGHTS[ckpt] = provenance(load_module(ckpt, device="cpu"), ckpt)["weights_sha256"]
-    return _WEIGHTS[ckpt]
 
 
 def run_rows(args, kind: str, method: str, seed: int) -> list[dict]:
@@ -162,22 +155,27 @@ def valtable(args) -> str:
         if not per_seed:
             continue
         seeds = ",".join(map(str, per_seed))
+        swept = cells(per_seed, where={"steps": k, "replan_every": args.replan_every, "seed": VAL_SEED})
         for solver in METHODS[method][1]:
             for temp in (TEMPERATURES if solver in STOCHASTIC else [None]):
-                cells = {}
+                shown = {}
                 for w in GUIDANCE:
-                    found = [r for rows in per_seed.values() for r in rows
-                             if _cell(r) == ((solver, k, w, temp), args.replan_every, VAL_SEED)]
-                    if len(found) == len(per_seed):
-                        values = [r["normalized_return_mean"] for r in found]
-                        m, se = (values[0], found[0]["normalized_return_se"]) if len(found) == 1 else mean_se(values)
-                        cells[w] = (m, se)
-                if not cells:
+                    found = [c for c in swept if c.setting["solver"] == solver and c.setting["guidance"] == w
+                             and c.setting["temperature"] == temp]
+                    if len(found) > 1:
+                        sys.exit(f"rl_compare valtable: {method} {solver} K={k} w={w:g} T={temp} has "
+                                 f"{len(found)} settings (they differ in a field the table does not show)")
+                    if found and len(found[0].rows) == len(per_seed):
+                        cell = found[0]
+                        only = next(iter(cell.rows.values()))
+                        shown[w] = ((only[METRIC], only["normalized_return_se"]) if len(per_seed) == 1
+                                    else cell.mean_se(METRIC))
+                if not shown:
                     continue
-                best = max(cells, key=lambda w: cells[w][0])
-                text = [("(not run)" if w not in cells else
-                         (f"**{cells[w][0]:.3f} +- {cells[w][1]:.3f}**" if w == best else
-                          f"{cells[w][0]:.3f} +- {cells[w][1]:.3f}")) for w in GUIDANCE]
+                best = max(shown, key=lambda w: shown[w][0])
+                text = [("(not run)" if w not in shown else
+                         (f"**{shown[w][0]:.3f} +- {shown[w][1]:.3f}**" if w == best else
+                          f"{shown[w][0]:.3f} +- {shown[w][1]:.3f}")) for w in GUIDANCE]
                 lines.append(f"| {LABELS[method]} | {seeds} | {solver} | {'-' if temp is None else f'{temp:g}'} | "
                              + " | ".join(text) + " |")
     table_md = "\n".join(lines) + "\n"
@@ -188,41 +186,38 @@ def valtable(args) -> str:
     return table_md
 
 
-def _setting(r: dict) -> tuple:
-    return (r["solver"], r["steps"], r["guidance"], r.get("temperature"))
-
-
-def _cell(r: dict) -> tuple:
-    """A row's cell: its setting, its replanning interval and its episode seed (validation or test)."""
-    return _setting(r), r["replan_every"], r["seed"]
+def _validation(args, method: str):
+    """Which validation rows a choice reads: the method's samplers, the replanning interval, the validation
+    episodes."""
+    samplers = METHODS[method][1]
+    return lambda r: r["solver"] in samplers and r["replan_every"] == args.replan_every and r["seed"] == VAL_SEED
 
 
 def select(args) -> dict:
+    """Per method, sampler and K the setting chosen on validation (:func:`gf.evaluation.selection.select`, over the
+    training seeds ``--seeds``), and per K the sampler chosen there (``method|best|K``: that sampler's entry) ->
+    ``{out}/selected.json``."""
     chosen = {}
     for method in args.methods:
-        per_seed = [run_rows(args, "val", method, s) for s in args.seeds]
-        if not all(per_seed):
+        runs = {s: run_rows(args, "val", method, s) for s in args.seeds}
+        if not all(runs.values()):
             print(f"rl_compare select: no validation rows of {method} for every seed; skipped", file=sys.stderr)
             continue
-        by_setting: dict[tuple, list[float]] = {}
-        for rows in per_seed:
-            for r in rows:
-                if r["replan_every"] == args.replan_every and r["seed"] == VAL_SEED:
-                    by_setting.setdefault(_setting(r), []).append(r["normalized_return_mean"])
-        complete = {k: sum(v) / len(v) for k, v in by_setting.items() if len(v) == len(args.seeds)}
+        where = _validation(args, method)
+        per = {(c.group["solver"], c.group["steps"]): c
+               for c in choose(runs, METRIC, group_by=("solver", "steps"), where=where, missing="skip")}
         for solver in METHODS[method][1]:
-            for k in sorted({s[1] for s in complete if s[0] == solver}):
-                cands = {s: v for s, v in complete.items() if s[0] == solver and s[1] == k}
-                best = max(cands, key=cands.get)
-                chosen[f"{method}|{solver}|{k}"] = {"method": method, "solver": solver, "steps": k,
-                                                   "guidance": best[2], "temperature": best[3],
-                                                   "validation_return": cands[best], "candidates": len(cands),
-                                                   "training_seeds": list(args.seeds)}
+            for k in sorted(k for s, k in per if s == solver):
+                c = per[(solver, k)]
+                chosen[f"{method}|{solver}|{k}"] = {
+                    "method": method, "solver": solver, "steps": k, "guidance": c.setting["guidance"],
+                    "temperature": c.setting["temperature"], "validation_return": c.validation_mean,
+                    "candidates": c.candidates, "training_seeds": list(args.seeds), "setting": c.setting}
         # the best sampler per K on validation
-        for k in sorted({c["steps"] for c in chosen.values() if c["method"] == method}):
-            mine = [c for c in chosen.values() if c["method"] == method and c["steps"] == k]
-            best = max(mine, key=lambda c: c["validation_return"])
-            chosen[f"{method}|best|{k}"] = {**best, "sampler_choice": "best on validation"}
+        for c in sorted(choose(runs, METRIC, group_by=("steps",), where=where, missing="skip"),
+                        key=lambda c: c.group["steps"]):
+            own = chosen[f"{method}|{c.setting['solver']}|{c.group['steps']}"]
+            chosen[f"{method}|best|{c.group['steps']}"] = {**own, "sampler_choice": "best on validation"}
     path = args.out / "selected.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(chosen, indent=1) + "\n")
@@ -238,13 +233,22 @@ def _nearest(chosen: dict, method: str, solver: str, k: int) -> dict | None:
     """The setting chosen for ``method``'s ``solver`` at the validated K nearest ``k`` (in log K); ``solver="best"``:
     the sampler chosen on validation there, with its setting."""
     if solver == "best":
-        cands = [c for c in chosen.values() if c["method"] == method and c.get("sampler_choice")]
-    else:
-        cands = [c for c in chosen.values() if c["method"] == method and c["solver"] == solver
-                 and "sampler_choice" not in c]
-    if not cands:
-        return None
-    return min(cands, key=lambda c: abs(math.log(c["steps"]) - math.log(k)))
+        return nearest(list(chosen.values()), "steps", k,
+                       where=lambda c: c["method"] == method and bool(c.get("sampler_choice")))
+    return nearest(list(chosen.values()), "steps", k,
+                   where=lambda c: c["method"] == method and c["solver"] == solver and "sampler_choice" not in c)
+
+
+def _grid(c: dict) -> str | None:
+    """The time grid of a choice for gf evaluate (``None``: the uniform grid, gf evaluate's default)."""
+    grid = _setting(c).get("time_grid")
+    return None if grid in (None, "uniform") else grid
+
+
+def _setting(c: dict) -> dict:
+    """A choice's setting: every spec field but the seed (a selection written before they were recorded: its
+    sampler, K, w and T, which then must name one test row)."""
+    return c.get("setting") or {f: c[f] for f in ("solver", "steps", "guidance", "temperature")}
 
 
 def test(args) -> None:
@@ -261,50 +265,39 @@ def test(args) -> None:
                 temps = [c["temperature"]] if c["temperature"] is not None else None
                 gf_evaluate(ckpt, table_path(args.out, args.kind, method, seed, args.step), seed=TEST_SEED,
                             episodes=args.test_episodes, replan=args.replan_every, guidance=[c["guidance"]],
-                            solvers=[c["solver"]], temperatures=temps, steps=[k], dry=args.dry_run)
-
-
-def _test_cell(rows: list[dict], c: dict, k: int, replan: int) -> dict | None:
-    for r in rows:
-        if _cell(r) == ((c["solver"], k, c["guidance"], c["temperature"]), replan, TEST_SEED):
-            return r
-    return None
-
-
-def mean_se(values: list[float]) -> tuple[float, float]:
-    n = len(values)
-    m = sum(values) / n
-    se = math.sqrt(sum((v - m) ** 2 for v in values) / (n - 1) / n) if n > 1 else float("nan")
-    return m, se
+                            solvers=[c["solver"]], temperatures=temps, steps=[k], time_grid=_grid(c), dry=args.dry_run)
 
 
 def table(args) -> list[dict]:
     chosen = json.loads((args.out / "selected.json").read_text())
     out_rows = []
     for method in args.methods:
-        tables = [run_rows(args, args.kind, method, s) for s in args.seeds]
+        tables = {s: run_rows(args, args.kind, method, s) for s in args.seeds}
         for solver in METHODS[method][1] + ["best"]:
             for k in args.k:
                 c = _nearest(chosen, method, solver, k)
                 if c is None:
                     continue
-                cells = [_test_cell(t, c, k, args.replan_every) for t in tables]
-                if any(x is None for x in cells):
+                try:
+                    found = report(_setting(c), tables, METRIC, steps=k,
+                                   where={"replan_every": args.replan_every, "seed": TEST_SEED})
+                except MissingCell:
                     continue
-                m, se = mean_se([x["normalized_return_mean"] for x in cells])
+                seed_rows = list(found.rows.values())
+                m, se = found.mean, found.se
                 out_rows.append({"method": method, "label": LABELS[method], "sampler": solver,
-                                 "solver": c["solver"], "steps": k, "nfe_per_plan": cells[0]["nfe_per_plan"],
+                                 "solver": c["solver"], "steps": k, "nfe_per_plan": seed_rows[0]["nfe_per_plan"],
                                  "guidance": c["guidance"], "temperature": c["temperature"],
-                                 "return_mean": m, "return_se": se, "seeds": len(cells),
-                                 "per_seed": [x["normalized_return_mean"] for x in cells],
-                                 "episode_se": [x["normalized_return_se"] for x in cells],
-                                 "ms_per_plan": sum(x["ms_per_plan"] for x in cells) / len(cells),
-                                 "dataset_normalized_return": cells[0]["dataset_normalized_return"],
-                                 "episodes": cells[0]["episodes"], "replan_every": args.replan_every,
+                                 "return_mean": m, "return_se": se, "seeds": len(seed_rows),
+                                 "per_seed": [x["normalized_return_mean"] for x in seed_rows],
+                                 "episode_se": [x["normalized_return_se"] for x in seed_rows],
+                                 "ms_per_plan": sum(x["ms_per_plan"] for x in seed_rows) / len(seed_rows),
+                                 "dataset_normalized_return": seed_rows[0]["dataset_normalized_return"],
+                                 "episodes": seed_rows[0]["episodes"], "replan_every": args.replan_every,
                                  "step": args.step, "selected_on": _selected_on(c)})
     if not out_rows:
         sys.exit("rl_compare table: no test rows yet (run: rl_compare.py test)")
-    from gf.results import format_table, write_table
+    from gf.evaluation.table import format_table, write_table
 
     prefix = args.out / f"table_{args.kind}_step{args.step}"
     write_table(out_rows, prefix)
@@ -401,7 +394,7 @@ def curves(args) -> None:
             temps = [c["temperature"]] if c["temperature"] is not None else None
             gf_evaluate(ckpt, args.out / "curves" / f"{method}_s{seed}", seed=TEST_SEED, episodes=args.test_episodes,
                         replan=args.replan_every, guidance=[c["guidance"]], solvers=[c["solver"]], temperatures=temps,
-                        steps=[k], dry=args.dry_run)
+                        steps=[k], time_grid=_grid(c), dry=args.dry_run)
 
 
 def walker(args) -> None:
@@ -419,7 +412,7 @@ def walker(args) -> None:
         temps = [c["temperature"]] if c["temperature"] is not None else None
         gf_evaluate(found[0], args.out / "walker" / method, seed=TEST_SEED, episodes=args.test_episodes,
                     replan=args.replan_every, guidance=[c["guidance"]], solvers=[c["solver"]], temperatures=temps,
-                    steps=[k], dry=args.dry_run)
+                    steps=[k], time_grid=_grid(c), dry=args.dry_run)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -438,7 +431,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--test-episodes", type=int, default=20)
     p.add_argument("--kind", default="test", help="test/table: the table family (test; test_replan1 ...)")
     p.add_argument("--time-grid", default="uniform",
-                   help="validate, valtable: the samplers' time grid (gf.time_grids; default uniform, the paper's); another grid "
+                   help="validate, valtable: the samplers' time grid (gf.sampling.time_grids; default uniform, the paper's); another grid "
                         "writes a side table val_<grid>/ that select does not read")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "d4rl")
     p.add_argument("--out", type=Path, default=ROOT / "results" / "rl" / "compare")
@@ -447,7 +440,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.k = [int(v) for v in str(args.k).replace(" ", ",").split(",") if v]
     args.steps = [int(v) for v in args.steps.split(",") if v]
     args.samplers = args.samplers.split(",") if args.samplers else None
-    from gf.time_grids import time_grid_label
+    from gf.sampling.time_grids import time_grid_label
 
     try:
         args.time_grid = time_grid_label(args.time_grid)

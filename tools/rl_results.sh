@@ -15,6 +15,8 @@
 #   bash tools/rl_results.sh compare_train   # flow, DDPM-v, DDPM-eps (and the flow on DDPM-v's training side) x SEEDS, 16k steps
 #     (METHODS="diffusion_v_ot": v-prediction on the flow's FM-OT path and uniform t, the parametrisation alone)
 #   bash tools/rl_results.sh compare         # validation sweep, selection, test episodes, table, speedup, figure
+#   bash tools/rl_results.sh compare_tables  # selection, tables, speedup, figures and the validation table again from
+#     the rows there (no training, no evaluation; OUT=DIR: from a copy of results/rl/compare in DIR, to diff)
 #   bash tools/rl_results.sh compare_grid    # the flows' K = 10 validation sweep on DDPM-v's noise levels (snr-cosine:200)
 #   bash tools/rl_results.sh compare_valtable  # the validation sweep as a markdown table (each method with those of SEEDS it has)
 #   bash tools/rl_results.sh compare_curves  # return vs training step (2k, 4k, 8k, 16k) at each method's best sampler
@@ -148,6 +150,14 @@ case "${1:-guidance}" in
     $T --methods ddpm_v --k 100 --samplers ddpm --replan-every 1 --kind test_replan1
     $C table --k 10,100 --replan-every 1 --kind test_replan1
     ;;
+  compare_tables)  # what `compare` and `compare_valtable` write after their evaluations, from the rows alone
+    C="$PY tools/rl_compare.py"
+    O="--out ${OUT:-results/rl/compare} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
+    $C select --methods flow ddpm_v $O
+    $C table --methods flow ddpm_v --k 1,2,5,10,20,50,100 $O
+    $C table --methods flow ddpm_v --k 10,100 --replan-every 1 --kind test_replan1 $O
+    $C valtable --methods flow ddpm_v ddpm_eps flow_ddpm_t v_ot --k "${K_VAL:-10}" $O
+    ;;
   compare_grid)  # the flows' samplers on the 200-step cosine DDPM's knots at equal SNR: DDPM-v's sampler, the flow's net
     C="$PY tools/rl_compare.py --methods ${METHODS:-flow flow_ddpm_t} --seeds ${SEEDS:-0 1 2} --step ${STEP:-16000}"
     $C validate --k "${K_VAL:-10}" --time-grid snr-cosine:200
@@ -172,5 +182,5 @@ case "${1:-guidance}" in
     # the hopper comparison's chosen settings (results/rl/compare/selected.json), on walker2d's test episodes
     $PY tools/rl_compare.py walker
     ;;
-  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_grid|compare_valtable|compare_curves|walker" >&2; exit 2 ;;
+  *) echo "usage: $0 data|train|seeds|guidance|steps|ddimeps|speed|plan|rtgnoise|diffusion_v|compare_train|compare|compare_tables|compare_grid|compare_valtable|compare_curves|walker" >&2; exit 2 ;;
 esac

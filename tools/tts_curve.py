@@ -50,7 +50,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", required=True, help="output prefix: {out}.csv, {out}.json, {out}.png")
     p.add_argument("--eval-rows", nargs="*", default=[], help="gf evaluate --task tts tables (.json) of checkpoints")
     args = p.parse_args(argv)
-    from gf.results import format_table, write_table
+    from gf.evaluation.table import format_table, write_table
 
     s = read_scalars(Path(args.run))
     if not s["val/wer"]:

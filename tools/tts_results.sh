@@ -10,7 +10,9 @@
 #   bash tools/tts_results.sh tune_w    # only tune's first sweeps, the guidance weight per mode for Euler and for the
 #                                       # recipe's ancestral T = 0.5 -> results/tts/val/*_w, *_ancestral_w
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
-#                                       # on validation, and with the sampler chosen there -> results/tts/espeak_cpu_*
+#                                       # on validation (gf select on tune_w's tables), and the ancestral sampler at
+#                                       # its w chosen there -> results/tts/espeak_cpu_*
+#   bash tools/tts_results.sh select    # wer's choices with their validation and test WER -> results/tts/selected.*
 #   bash tools/tts_results.sh ablate    # the training levers one at a time at STEPS (default 2,500) steps (each run a
 #                                       # whole warmup + cosine schedule), LEVERS (default: the measured ones) one
 #                                       # after the other (SIDE=1: side by side, one thread each) -> runs/tts/ablate_<lever>
@@ -27,8 +29,8 @@
 #                                       # ancestral T = 0.5, w = 2, NFE 16 on the sway grid)
 # Every gf evaluate here goes through $EVAL, which --resume's it: a rerun computes only the cells (weights hash +
 # settings) not in its table.
-# N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (W_TEXT, W_CONT,
-# W_ANC: of `wer`, chosen on validation); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
+# N (default: all) limits the utterances per mode; W the guidance weight of `tune`'s later sweeps (`wer` takes its
+# weights from gf select on the validation tables, not from the environment); MODES (default "text-only continuation") the modes of `tune` and `wer`, e.g. one per process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONWARNINGS=ignore
@@ -39,6 +41,9 @@ W=${W:-2}
 EVAL="$GF evaluate --task tts --resume"  # every evaluation below: reruns reuse the cells their table has
 NARG=$([ -n "${N:-}" ] && echo "--num-utterances $N" || echo "")
 VAL="--split val --no-progress $NARG"
+# the setting that minimises the validation WER of $RUN's weights in results/tts/val/$1 (tune_w), its fields $2
+pick() { $GF select --val "results/tts/val/$1" --ckpt "$RUN" --metric wer --minimize --print "$2"; }
+unique() { echo "$1" | tr , '\n' | awk '!seen[$0]++' | paste -sd, -; }  # 1,2,2 -> 1,2
 ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr wide deep"  # the levers results/README.md reports
 case "${1:-wer}" in
   data)
@@ -90,18 +95,28 @@ case "${1:-wer}" in
     ;;
   wer)
     for mode in ${MODES:-text-only continuation}; do
-      # w chosen on validation per mode (results/tts/val/*_w, `tune_w`): 3 for both (the 5,000-step schedule's
-      # step-2,500 checkpoint had chosen 2.5 text-only, 2 continuation)
-      # (and text-only also at the WER callback's w = 2)
-      WM=$([ "$mode" = text-only ] && echo "2,${W_TEXT:-3}" || echo "${W_CONT:-3}")
-      $EVAL --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "1,$WM" --solver euler \
+      # the settings chosen on validation (`tune_w`'s tables results/tts/val/${mode}_w and ${mode}_ancestral_w) by
+      # gf select: the lowest validation WER (at 2,500 steps: w = 3 for Euler and 2.5 for ancestral, both modes;
+      # the 5,000-step schedule's step-2,500 checkpoint had chosen 2.5 text-only, 2 continuation)
+      W_EULER=$(pick "${mode}_w" guidance)
+      ANC=$(pick "${mode}_ancestral_w" solver,temperature,guidance)  # the recipe's sampler, ancestral T = 0.5
+      read -r S_ANC T_ANC W_ANC <<< "$ANC"
+      # unguided, the WER callback's w = 2 (text-only) and the w chosen on validation
+      WM=$([ "$mode" = text-only ] && echo "1,2,$W_EULER" || echo "1,$W_EULER")
+      $EVAL --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "$(unique "$WM")" --solver euler \
         --nfe 16 --time-grid sway:-1 $NARG --no-progress --out "results/tts/espeak_cpu_$mode"
-      # the sampler chosen on validation (ancestral, T = 0.5) at w = 2 and at its w chosen on validation
-      # (results/tts/val/*_ancestral_w: 2.5 for both modes)
-      $EVAL --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "2,${W_ANC:-2.5}" \
-        --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 $NARG --no-progress \
+      # the ancestral sampler at w = 2 and at its w chosen on validation
+      $EVAL --ckpt "$RUN" --mode "$mode" --prompt-seconds 3 --guidance "$(unique "2,$W_ANC")" \
+        --solver "$S_ANC" --temperature "$T_ANC" --nfe 16 --time-grid sway:-1 $NARG --no-progress \
         --out "results/tts/espeak_cpu_$mode"
     done
+    ;;
+  select)
+    # the choices of `wer` and their test WER, per mode and sampler -> results/tts/selected.{csv,json}
+    V=results/tts/val
+    $GF select --val "$V/text-only_w,$V/text-only_ancestral_w,$V/continuation_w,$V/continuation_ancestral_w" \
+      --ckpt "$RUN" --test results/tts/espeak_cpu_text-only,results/tts/espeak_cpu_continuation --metric wer --minimize \
+      --group-by mode,solver --out results/tts/selected
     ;;
   ablate)
     # one lever each against the reference (the recipe itself), all at STEPS (default 2,500) steps
@@ -181,6 +196,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|ablate|ablate_wer|ablate_table|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|bench|before|short|sample" >&2; exit 2
     ;;
 esac

@@ -20,7 +20,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.995  # updated every 10 steps (app:expr_details)
         update_every_n_steps: 10
@@ -48,12 +48,6 @@ model:
       init_args:
         num_timesteps: 200
     prediction: v  # v-prediction (Salimans & Ho 2022)
-    temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
-    # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
-    # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha multiplies
-    # the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized (|x| <= 12 in
-    # hopper-medium); 5 keeps all but the rarest values (results/README.md, "Offline RL").
-    clip_x1: 5.0
     net:
       class_path: gf.nets.TemporalUNet
       init_args:
@@ -69,9 +63,16 @@ model:
       class_path: torch.optim.Adam
       init_args:
         lr: 0.0005
-    sample_guidance: 2.0
-    sample_steps: 200
-    sample_solver: ddpm
+    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+      solver: ddpm
+      steps: 200
+      guidance: 2.0
+      temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
+      # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
+      # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha
+      # multiplies the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized
+      # (|x| <= 12 in hopper-medium); 5 keeps all but the rarest values (results/README.md, "Offline RL").
+      clip_x1: 5.0
     idm_hidden: 1024
     idm_dropout: 0.1
     idm_lr: 0.0001

@@ -20,7 +20,7 @@ trainer:
       save_dir: ${...default_root_dir}
       name: logs
   callbacks:
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.995  # updated every 10 steps (app:expr_details)
         update_every_n_steps: 10
@@ -59,9 +59,10 @@ model:
       class_path: torch.optim.Adam
       init_args:
         lr: 0.0002
-    sample_guidance: 1.5
-    sample_steps: 10
-    sample_solver: euler
+    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+      solver: euler
+      steps: 10
+      guidance: 1.5
     idm_hidden: 1024
     idm_dropout: 0.1
     idm_lr: 0.0001

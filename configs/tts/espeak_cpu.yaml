@@ -47,7 +47,7 @@ trainer:
         guidance: 2.0
         steps: 16
         solver: euler
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.999
         update_starting_at_step: 499  # zero-based in Lightning: the EMA starts at optimizer step 500
@@ -96,11 +96,12 @@ model:
         final_div_factor: 100.0
     # gf sample's defaults: the sampler of the best test rows (results/README.md), chosen on validation: ancestral
     # posterior steps at temperature 0.5, w = 2, 16 NFE on F5-TTS's sway grid (more steps near the noise end)
-    sample_guidance: 2.0
-    sample_steps: 16
-    sample_solver: ancestral
-    sample_temperature: 0.5
-    sample_time_grid: sway:-1
+    sampling:
+      solver: ancestral
+      steps: 16
+      guidance: 2.0
+      temperature: 0.5
+      time_grid: sway:-1
 data:
   class_path: datamodules.mel.MelDataModule
   init_args:

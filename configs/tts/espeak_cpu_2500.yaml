@@ -37,7 +37,7 @@ trainer:
         guidance: 2.0
         steps: 8
         solver: midpoint
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.999
         update_starting_at_step: 499  # zero-based in Lightning: the EMA starts at optimizer step 500
@@ -78,9 +78,10 @@ model:
       init_args:
         start_factor: 0.01
         total_iters: 300
-    sample_guidance: 2.0
-    sample_steps: 16  # midpoint: NFE 32
-    sample_solver: midpoint
+    sampling:
+      solver: midpoint
+      steps: 16  # midpoint: NFE 32
+      guidance: 2.0
 data:
   class_path: datamodules.mel.MelDataModule
   init_args:

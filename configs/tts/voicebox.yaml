@@ -34,7 +34,7 @@ trainer:
         guidance: 1.8
         steps: 16
         solver: midpoint
-    - class_path: lightning.pytorch.callbacks.EMAWeightAveraging
+    - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.9999
         update_starting_at_step: 4999  # zero-based in Lightning: the EMA starts at optimizer step 5000
@@ -75,9 +75,10 @@ model:
       init_args:
         start_factor: 0.0002
         total_iters: 5000
-    sample_guidance: 1.8
-    sample_steps: 16  # midpoint: NFE 32
-    sample_solver: midpoint
+    sampling:
+      solver: midpoint
+      steps: 16  # midpoint: NFE 32
+      guidance: 1.8
 data:
   class_path: datamodules.mel.MelDataModule
   init_args:

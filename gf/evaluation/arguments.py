@@ -2,8 +2,10 @@
 each), and the sampling specs they describe.
 
 :func:`add_eval_arguments`: ``--ckpt --seed --device --precision --out --resume --no-progress``.
-:func:`add_sampler_arguments`: ``--guidance --solver --steps|--nfe --temperature --noise-std --sde-diffusion
---time-grid --sde-norm --sde-last-step --ddim-eps --clip-x1``; lists are comma-separated and swept as a product.
+:func:`add_sampler_arguments`: ``--guidance --solver --steps|--nfe --noise-std`` and one option per sampler option of
+the registry (:mod:`gf.sampling.base`: ``--temperature --clip-x1 --ddim-eps --sde-diffusion --sde-norm
+--sde-last-step --atol --rtol --time-grid``, and any a registered sampler adds); lists are comma-separated and
+swept as a product.
 :func:`sampling_specs` turns them into :class:`~gf.evaluation.SampleSpec` s from a module's defaults, and
 :func:`default_out` says where outputs go when ``--out`` is not given: under the checkpoint's run
 (``RUN/eval/TASK``), never into the repository's ``results/``.
@@ -17,15 +19,12 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from gf.parsing import clip_value, float_list, guidance_list, positive_int_list, solver_list, str_list
+from gf.parsing import float_list, guidance_list, positive_int_list, solver_list
 from gf.precision import SAMPLE_PRECISIONS
-from gf.time_grids import parse_time_grid
+from gf.sampling import all_options, check_solver, readers, reads, sampler_names, stages_of, steps_for_nfe
 
 __all__ = ["add_eval_arguments", "add_sampler_arguments", "sampling_specs", "check_sampler_options", "default_out",
            "run_dir"]
-
-SDE_DIFFUSION_CHOICES = ("sigma", "sbdm", "constant")
-SDE_LAST_STEP_CHOICES = ("mean", "euler", "tweedie")
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser, several_checkpoints: bool = False, out_help: str | None = None,
@@ -45,63 +44,97 @@ def add_eval_arguments(parser: argparse.ArgumentParser, several_checkpoints: boo
     parser.add_argument("--precision", choices=SAMPLE_PRECISIONS, default=None,
                         help="the network's precision while sampling: 32, or bf16 autocast (the solver stays fp32; "
                              "bf16 is fast only where the CPU has native bf16); default: the checkpoint's "
-                             "sample_precision")
+                             "sampling.precision")
     parser.add_argument("--out", default=None,
                         help=out_help or "output prefix: {out}.csv, {out}.json and figures (default: RUN/eval/TASK "
                                          "under the checkpoint's run folder)")
     if resume:
         parser.add_argument("--resume", action="store_true",
                             help="reuse the rows of {out}.json computed from the same weights (a hash of them) with "
-                                 "the same settings, and compute only the other cells")
+                                 "the same settings by the same code (code_sha), and compute only the other cells")
+        parser.add_argument("--reuse-other-code", action="store_true",
+                            help="with --resume, also reuse rows that other code computed (another code_sha: a "
+                                 "hash of the gf, tasks and datamodules source), marked other_code in the table")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (also GF_PROGRESS=0)")
 
 
 def add_sampler_arguments(parser: argparse.ArgumentParser, guidance_default: Sequence | None,
                           guidance_help: str = "", budgets: str = "steps,nfe") -> None:
-    """The sampler options (module docstring). ``budgets``: which of ``--steps`` and ``--nfe`` the task takes."""
+    """The sampler options (module docstring): the common ``--guidance --solver --steps|--nfe --noise-std`` and one
+    option per sampler option of the registry (:mod:`gf.sampling.base`), with its type, choices and help.
+    ``budgets``: which of ``--steps`` and ``--nfe`` the task takes."""
     parser.add_argument("--guidance", type=guidance_list, default=guidance_default,
                         help="comma-separated guidance weights w (w = 1: unguided; (1 - w) u(x) + w u(x|y)) and/or "
-                             "schedules such as interval:2.0:0.2:0.8 (gf.schedules)" + guidance_help)
+                             "schedules such as interval:2.0:0.2:0.8 (gf.guidance.schedules)" + guidance_help)
     parser.add_argument("--solver", type=solver_list, default=None,
-                        help="comma-separated samplers: euler, midpoint, heun, rk4, dopri5 (adaptive), ... (ODE); "
-                             "ancestral (= ddpm), ddim, sde (steps on the model's Gaussian path, any flow or DDPM); "
-                             "default: the checkpoint's sample_solver")
+                        help="comma-separated samplers (gf samplers lists them): "
+                             + ", ".join(sampler_names()) + "; default: the checkpoint's sampling.solver")
     if "steps" in budgets:
         parser.add_argument("--steps", type=positive_int_list, default=None,
-                            help="comma-separated step counts (default: the checkpoint's sample_steps)")
+                            help="comma-separated step counts (default: the checkpoint's sampling.steps)")
     if "nfe" in budgets:
         parser.add_argument("--nfe", type=positive_int_list, default=None,
                             help="comma-separated NFE budgets; steps = NFE / evaluations per step of the solver, "
                                  "rounded down (and said so) when it does not divide")
-    parser.add_argument("--temperature", type=float_list, default=None,
-                        help="comma-separated noise scales T of the injected noise of ancestral/ddpm/sde (1: the "
-                             "exact sampler; < 1 sharpens); default: the checkpoint's sample_temperature (a DDPM's "
-                             "temperature; 1 unless set)")
     parser.add_argument("--noise-std", type=float_list, default=None,
                         help="comma-separated std nu of the starting noise N(0, nu^2 I) (default 1)")
-    parser.add_argument("--sde-diffusion", type=str_list, default=None,
-                        help="comma-separated diffusion coefficients w(t) of the sde sampler: sigma (norm sigma_t, "
-                             "SiT's), sbdm (DDPM's reverse SDE), constant (default sigma)")
-    parser.add_argument("--time-grid", type=str_list, default=None,
-                        help="comma-separated time grids of fixed-step solvers and path samplers: uniform (the "
-                             "paper's), sway:S (F5-TTS's sway sampling, -1 <= S <= 1) or snr-cosine:T (a T-step cosine "
-                             "DDPM's knots at equal SNR on the model's path; gf.time_grids); default: "
-                             "the checkpoint's sample_time_grid")
-    parser.add_argument("--sde-norm", type=float, default=None, help="scale of the sde's diffusion coefficient (1)")
-    parser.add_argument("--sde-last-step", choices=SDE_LAST_STEP_CHOICES, default=None,
-                        help="the sde's deterministic last step: mean (drift only, SiT's), euler (the ODE's) or "
-                             "tweedie (x1_hat); default mean")
-    parser.add_argument("--ddim-eps", choices=("raw", "from_x1"), default=None,
-                        help="ddim/sde with clip-x1: the eps a step keeps (raw: the net's, as diffusers; from_x1: "
-                             "re-derived from the clipped x1_hat, as ADM); default: the checkpoint's")
-    parser.add_argument("--clip-x1", type=clip_value, default=None,
-                        help="ancestral/ddpm/ddim/sde: clip x1_hat to [-C, C], or 'none'; default: the checkpoint's")
+    for name, opt in all_options().items():
+        default = "none" if opt.default is None else opt.default
+        parser.add_argument(_flag(name), dest=name, type=_option_parser(name, opt), default=None,
+                            metavar=_metavar(opt),
+                            help=("comma-separated " if opt.sweep else "") + opt.help
+                            + f" (read by {', '.join(readers(name))}; default: the checkpoint's sampling.{name}, "
+                              f"else {default})")
+
+
+#: what a nullable option's ``none`` parses to (not ``None``, which means "not given")
+NULL = type("Null", (), {"__repr__": lambda self: "none"})()
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _metavar(opt) -> str | None:
+    if opt.choices is None:
+        return None
+    return ("{" + ",".join(map(str, opt.choices)) + "}") + (",..." if opt.sweep else "")
+
+
+def _option_parser(name: str, opt):
+    """The argparse ``type`` of option ``name``: one value, or a comma-separated list when it is swept."""
+
+    def one(text: str):
+        text = text.strip()
+        if opt.nullable and text.lower() == "none":
+            return NULL
+        value = text if opt.type is str else _number(text, opt.type)
+        try:
+            return opt.validate(name, value)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    def parse(text: str):
+        if not opt.sweep:
+            return one(text)
+        values = [one(v) for v in text.split(",") if v.strip()]
+        if not values:
+            raise argparse.ArgumentTypeError(f"{_flag(name)} names no value")
+        return values
+
+    parse.__name__ = name  # argparse's "invalid <name> value" message
+    return parse
+
+
+def _number(text: str, kind: type):
+    try:
+        return kind(float(text)) if kind is int else kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got "
+                                         f"{text!r}") from None
 
 
 def _steps_of(args, solver: str) -> list[tuple[int | None, str]]:
-    from gf.evaluation.spec import steps_for_nfe
-    from gf.stochastic import stages_of
-
     nfe = getattr(args, "nfe", None)
     if stages_of(solver) is None:  # adaptive: its own steps; an NFE budget is refused (steps_for_nfe says why)
         if nfe:
@@ -120,87 +153,74 @@ def _steps_of(args, solver: str) -> list[tuple[int | None, str]]:
     return [(s, "") for s in steps] if steps else [(None, "")]
 
 
-#: option -> the spec field it sets; an option no chosen solver reads is an error (never silently dropped)
-READ_OPTIONS = (("--temperature", "temperature"), ("--sde-diffusion", "sde_diffusion"), ("--sde-norm", "sde_norm"),
-                ("--sde-last-step", "sde_last_step"), ("--clip-x1", "clip_x1"), ("--ddim-eps", "ddim_eps"),
-                ("--time-grid", "time_grid"))
+def _given(args: argparse.Namespace) -> dict[str, Any]:
+    """The sampler options given on the command line (``name -> value or list``; ``none`` as ``None``)."""
+    out = {}
+    for name in all_options():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        out[name] = [None if v is NULL else v for v in value] if isinstance(value, list) else (
+            None if value is NULL else value)
+    return out
 
 
 def check_sampler_options(args: argparse.Namespace, solvers: Sequence[str]) -> None:
     """Refuse options that none of ``solvers`` reads, ``--steps`` with ``--nfe``, and empty lists."""
-    from gf.evaluation.spec import SOLVER_FIELDS
-    from gf.stochastic import check_solver
-
     for s in solvers:
         check_solver(s)
     if getattr(args, "steps", None) is not None and getattr(args, "nfe", None) is not None:
         raise ValueError("give at most one of --steps and --nfe")
-    from gf.stochastic import stages_of
-
     if getattr(args, "steps", None) and all(stages_of(s) is None for s in solvers):
         raise ValueError(f"--steps: --solver {','.join(solvers)} is adaptive and chooses its own steps (atol/rtol)")
-    for option in ("steps", "nfe", "temperature", "noise_std", "sde_diffusion", "time_grid", "solver"):
+    for option in ("steps", "nfe", "noise_std", "solver"):
         if getattr(args, option, None) == []:
             raise ValueError(f"--{option.replace('_', '-')} names no value")
-    reads = {f for s in solvers for f in SOLVER_FIELDS[s]}
-    for option, field in READ_OPTIONS:
-        given = getattr(args, option[2:].replace("-", "_"), None)
-        if given is not None and field not in reads:
-            users = sorted(s for s, fields in SOLVER_FIELDS.items() if field in fields)
-            raise ValueError(f"{option} is read by the {', '.join(users)} sampler(s), not by --solver "
+    read = {n for s in solvers for n in reads(s)}
+    for name, value in _given(args).items():
+        if value == []:
+            raise ValueError(f"{_flag(name)} names no value")
+        if name not in read:
+            raise ValueError(f"{_flag(name)} is read by the {', '.join(readers(name))} sampler(s), not by --solver "
                              f"{','.join(solvers)}")
-    for d in getattr(args, "sde_diffusion", None) or []:
-        if d not in SDE_DIFFUSION_CHOICES:
-            raise ValueError(f"--sde-diffusion {d!r}: choose from {', '.join(SDE_DIFFUSION_CHOICES)}")
-    for g in getattr(args, "time_grid", None) or []:
-        try:
-            parse_time_grid(g)
-        except ValueError as e:
-            raise ValueError(f"--time-grid: {e}") from None
+        for v in value if isinstance(value, list) else [value]:
+            try:
+                all_options()[name].validate(name, v)
+            except ValueError as e:
+                raise ValueError(f"{_flag(name)}: {e}") from None
 
 
 def sampling_specs(args: argparse.Namespace, module, announce: bool = True, check: bool = True) -> list:
     """The specs the sampler options describe, from ``module.default_spec()`` (guidance left at the default: tasks
-    sweep ``--guidance`` themselves), in the order solver x steps x noise std x temperature x SDE diffusion x time
-    grid.
+    sweep ``--guidance`` themselves), in the order solver x steps x noise std x each swept option the solver reads
+    (in the registry's order: temperature, SDE diffusion, time grid, ...).
 
     A rounded NFE budget is said once on stderr (``announce``). With ``check`` (the default; a caller that checked
     the options for several checkpoints at once passes ``False``), :func:`check_sampler_options` refuses an option
     that no chosen solver reads, and ``--steps`` with ``--nfe``.
     """
-    from gf.evaluation.spec import SOLVER_FIELDS
-
     base = module.default_spec().replace(seed=args.seed)
     if getattr(args, "precision", None) is not None:
         base = base.replace(precision=args.precision)
-    overrides: dict[str, Any] = {}
-    if getattr(args, "ddim_eps", None) is not None:
-        overrides["ddim_eps"] = args.ddim_eps
-    if getattr(args, "clip_x1", None) is not None:
-        overrides["clip_x1"] = None if args.clip_x1 == "none" else float(args.clip_x1)
-    if getattr(args, "sde_norm", None) is not None:
-        overrides["sde_norm"] = args.sde_norm
-    if getattr(args, "sde_last_step", None) is not None:
-        overrides["sde_last_step"] = args.sde_last_step
-    base = base.replace(**overrides)
-    solvers = args.solver or [module.sample_solver]
+    given = _given(args)
+    declared = all_options()
+    base = base.replace(**{n: v for n, v in given.items() if not declared[n].sweep})
+    solvers = args.solver or [module.default_spec().solver]
     if check:
         check_sampler_options(args, solvers)
     specs, said = [], set()
     for solver in solvers:
-        fields = SOLVER_FIELDS[solver]
-        temps = (args.temperature or [None]) if "temperature" in fields else [None]
-        diffusions = (args.sde_diffusion or [None]) if "sde_diffusion" in fields else [None]
-        grids = (getattr(args, "time_grid", None) or [None]) if "time_grid" in fields else [None]
-        for (steps, note), nu, temp, diff, grid in itertools.product(_steps_of(args, solver), args.noise_std or [None],
-                                                                      temps, diffusions, grids):
+        swept = [n for n in reads(solver) if declared[n].sweep and n in given]
+        lists = [given[n] for n in swept]
+        for (steps, note), nu, *values in itertools.product(_steps_of(args, solver), args.noise_std or [None],
+                                                             *lists):
             if note and announce and note not in said:
                 said.add(note)
                 print(f"gf evaluate: {note}", file=sys.stderr)
-            change: dict[str, Any] = {"solver": solver, "steps": steps if steps is not None else module.sample_steps}
-            for name, value in (("noise_std", nu), ("temperature", temp), ("sde_diffusion", diff), ("time_grid", grid)):
-                if value is not None:
-                    change[name] = value
+            change: dict[str, Any] = {"solver": solver, "steps": steps if steps is not None else module._fixed_steps}
+            if nu is not None:
+                change["noise_std"] = nu
+            change.update(zip(swept, values))
             specs.append(module.resolve_spec(base.replace(**change)))  # precision auto: for the module's device
     return specs
 

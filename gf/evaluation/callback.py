@@ -78,7 +78,7 @@ class PeriodicEval(Callback):
         if avg is None:  # on_fit_start checked the callback is there; it builds its copy at the start of fit
             raise RuntimeError(f"{type(self).__name__}: the EMA copy of the weights does not exist yet")
         # the copy was made before the module took its data facts (on_fit_start); it samples with the same ones
-        for name in ("data_state", "data_class", "data_shape", "sample_precision"):
+        for name in ("data_state", "data_class", "data_shape", "sampling", "_sampling_precision_given"):
             if getattr(pl_module, name, None) is not None:
                 setattr(avg, name, getattr(pl_module, name))
         return avg

@@ -21,6 +21,8 @@ from typing import Any, Iterator, Mapping, Protocol, runtime_checkable
 
 from torch import Tensor
 
+from gf.checkpoint import datamodule_class_path, datamodule_state  # noqa: F401  (re-exported)
+
 __all__ = ["ReferenceImages", "datamodule_class_path", "datamodule_state", "datamodule_from_checkpoint",
            "require_reference_images"]
 
@@ -48,21 +50,6 @@ def require_reference_images(dm: Any, source: str) -> ReferenceImages:
                         "DataModule with num_classes, reference_images(split, n, batch_size) and "
                         "reference_fingerprint(split, n) (gf.evaluation.data.ReferenceImages)")
     return dm
-
-
-def datamodule_class_path(checkpoint: Mapping[str, Any]) -> str | None:
-    """The class path of the checkpoint's DataModule: the config's (``_class_path``) or the module's record."""
-    hp = checkpoint.get("datamodule_hyper_parameters") or {}
-    path = hp.get("_class_path") if hasattr(hp, "get") else None
-    return path or checkpoint.get("gf_datamodule")
-
-
-def datamodule_state(checkpoint: Mapping[str, Any]) -> Any:
-    """The DataModule ``state_dict`` Lightning saved in ``checkpoint`` (``None`` when there is none)."""
-    path = datamodule_class_path(checkpoint)
-    if not path:
-        return None
-    return checkpoint.get(path.rpartition(".")[2])
 
 
 def datamodule_from_checkpoint(ckpt: str | Path, overrides: Mapping[str, Any] | None = None, trust: bool | None = None):

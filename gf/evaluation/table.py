@@ -8,29 +8,48 @@ A *cell* is one measurement: a model's weights, a :class:`~gf.evaluation.SampleS
 so a row is reused by ``--resume`` only for the same weights (a checkpoint retrained at the same path and step
 has a new key) and the same sampling. A reused row says ``"reused": true``.
 
+And only for the same code: every row records ``code_sha`` (:func:`gf.evaluation.provenance.code_sha`, a hash of
+the source of ``gf``, ``tasks`` and ``datamodules``; the table adds it to rows that lack it). On ``--resume`` a row
+whose key matches but whose ``code_sha`` is not this code's (or that has none: written before code hashes) is
+computed again, and the table says once on stderr how many rows of the file came from other code;
+``reuse_other_code=True`` (``--reuse-other-code``) reuses them, marked ``"other_code": true``.
+
 Writing: rank 0 holds the rows and writes ``{out}.json`` and ``{out}.csv`` after every cell, each to a temporary
 file moved over the old one (``os.replace``), so an interrupted run leaves a complete table. Rows of the earlier
 file that this run does not recompute are kept (other cells, or rows written before keys existed), and so are
-rows that another process wrote to the same file meanwhile: the file is read again before every write. JSON rows keep
+rows that another process wrote to the same file meanwhile: every read and every read-merge-write of the file holds
+an exclusive lock (``fcntl.flock`` of the sidecar ``{out}.json.lock``, removed by its holder after the write), so
+two processes that add rows to one ``--out`` at once keep every row of both (the lock is per file, on the same
+machine or on a shared file system with POSIX locks; where locks are refused the table warns once and writes
+without). JSON rows keep
 lists as lists; the CSV writes them as JSON. Under ``torchrun`` rank 0 reads the earlier file and every rank gets
 the done keys (:func:`gf.distributed.broadcast_from_rank0`), so all ranks skip the same cells.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
 import json
 import math
 import os
+import sys
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from gf.distributed import DistContext, broadcast_from_rank0, current
 
-__all__ = ["ResultTable", "cell_key", "atomic_write_text", "atomic_write_bytes", "plain"]
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): one writer per table
+    fcntl = None
+
+__all__ = ["ResultTable", "cell_key", "atomic_write_text", "atomic_write_bytes", "plain", "write_table", "format_table",
+           "identity_fields", "row_identity", "ddim_convention"]
 
 
 def plain(value: Any) -> Any:
@@ -93,24 +112,123 @@ def _csv_text(rows: Sequence[Mapping[str, Any]]) -> str:
     return buf.getvalue()
 
 
+_LOCK_WARNED: set[str] = set()
+
+
+@contextlib.contextmanager
+def file_lock(path: str | Path):
+    """Hold an exclusive ``fcntl.flock`` of the lock file ``path`` (created, and removed again before release).
+
+    A waiter that gets the lock of a file its holder removed meanwhile takes the new file's lock instead (it checks
+    that ``path`` is still the file it locked), so removing it is safe. Not re-entrant: a second ``file_lock`` of the
+    same path in the same process waits forever. Where ``fcntl`` is missing or the file system refuses locks it
+    warns once per path and runs unlocked."""
+    path = Path(path)
+    if fcntl is None:
+        yield
+        return
+    with contextlib.suppress(OSError):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as e:  # e.g. a read-only folder (a table only read)
+            fd, refused = None, e
+        else:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                refused = None
+            except OSError as e:  # e.g. a file system without locks
+                os.close(fd)
+                refused = e
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+        if refused is not None:
+            if str(path) not in _LOCK_WARNED:
+                _LOCK_WARNED.add(str(path))
+                warnings.warn(f"{path}: cannot lock ({refused}); writing without a lock (two processes writing this "
+                              "table at once may lose rows)", RuntimeWarning, stacklevel=3)
+            yield
+            return
+        try:
+            held = os.fstat(fd)
+            now = os.stat(path)
+            same = (held.st_dev, held.st_ino) == (now.st_dev, now.st_ino)
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # its holder removed it while this process waited: lock the new one
+    try:
+        yield
+    finally:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+        os.close(fd)
+
+
+def _content(row: Any) -> str:
+    return json.dumps(row, sort_keys=True, default=str)
+
+
+def _identity(row: Any) -> tuple[str, str]:
+    """Rows with a ``cell_key`` are one row per key (a newer row of the key replaces the older); others are their
+    content."""
+    if isinstance(row, dict) and row.get("cell_key"):
+        return ("key", str(row["cell_key"]))
+    return ("row", _content(row))
+
+
 class ResultTable:
     """The rows of one evaluation at ``out`` (``{out}.json``, ``{out}.csv``); see the module docstring.
 
-    ``resume``: reuse the rows of an earlier ``{out}.json`` whose key matches (:meth:`lookup`). Without it the
-    earlier file's rows are still kept in the written table unless ``keep_previous=False``, but never reused.
+    ``resume``: reuse the rows of an earlier ``{out}.json`` whose key matches (:meth:`lookup`) and whose
+    ``code_sha`` is this code's; ``reuse_other_code``: also those of other code (marked ``"other_code": true``).
+    Without ``resume`` the earlier file's rows are still kept in the written table unless ``keep_previous=False``,
+    but never reused. Rows that other processes add to the file while this table lives are kept either way.
     """
 
     def __init__(self, out: str | Path, resume: bool = False, ctx: DistContext | None = None,
-                 keep_previous: bool = True) -> None:
+                 keep_previous: bool = True, reuse_other_code: bool = False) -> None:
+        from gf.evaluation.provenance import code_sha
+
         self.out = Path(out)
         self.ctx = ctx if ctx is not None else current()
         self.json_path = self.out.with_name(self.out.name + ".json")
         self.csv_path = self.out.with_name(self.out.name + ".csv")
-        previous = self._read() if self.ctx.is_main and (resume or keep_previous) else []
-        done = {r["cell_key"]: r for r in previous if isinstance(r, dict) and r.get("cell_key")} if resume else {}
+        self.lock_path = self.out.with_name(self.out.name + ".json.lock")
+        self.code_sha = code_sha()
+        self.reuse_other_code = bool(reuse_other_code)
+        previous: list = []
+        if self.ctx.is_main:
+            with file_lock(self.lock_path):
+                previous = self._read()
+        done: dict[str, dict] = {}
+        if resume:
+            other: dict[str, int] = {}
+            for r in previous:
+                if not (isinstance(r, dict) and r.get("cell_key")):
+                    continue
+                if r.get("code_sha") != self.code_sha:
+                    sha = str(r.get("code_sha") or "none")
+                    other[sha] = other.get(sha, 0) + 1
+                    if not self.reuse_other_code:
+                        continue
+                    r = {**r, "other_code": True}
+                done[r["cell_key"]] = r
+            if other:
+                shas = ", ".join(f"{sha} ({n})" for sha, n in sorted(other.items()))
+                action = ("reusing them as --reuse-other-code asks (marked other_code)" if self.reuse_other_code
+                          else "recomputing; --reuse-other-code keeps them")
+                print(f"{sum(other.values())} rows of {self.json_path} came from other code (code_sha {shas}; this "
+                      f"code {self.code_sha}); {action}", file=sys.stderr, flush=True)
         self._done_keys: set[str] = broadcast_from_rank0(set(done), self.ctx)
         self._done = done
         self._previous = previous if keep_previous else []
+        # without keep_previous the rows of the file at the start are dropped, but not those other processes add later
+        self._stale = set() if keep_previous else {_content(r) for r in previous}
         self._keep_previous = keep_previous
         self.rows: list[dict] = []  # this run's rows (computed or reused), in order
 
@@ -171,6 +289,7 @@ class ResultTable:
         if key is not None:
             stored["cell_key"] = key
         stored.setdefault("reused", False)
+        stored.setdefault("code_sha", self.code_sha)
         self.rows.append(stored)
         if write:
             self.write()
@@ -192,12 +311,86 @@ class ResultTable:
         """Write ``{out}.json`` and ``{out}.csv`` atomically (rank 0 only; nothing when there are no rows)."""
         if not self.ctx.is_main:
             return
-        if self._keep_previous:  # rows another process wrote to the same table since this one started stay
-            known = {r.get("cell_key") for r in self._previous + self.rows if isinstance(r, dict)}
-            self._previous += [r for r in self._read() if isinstance(r, dict) and r.get("cell_key")
-                               and r["cell_key"] not in known]
-        rows = self.all_rows()
-        if not rows:
-            return
-        atomic_write_text(self.json_path, json.dumps(rows, indent=2, default=str) + "\n")
-        atomic_write_text(self.csv_path, _csv_text(rows))
+        with file_lock(self.lock_path):  # read, merge and write as one step: no other writer's row is lost
+            self._merge(self._read())
+            rows = self.all_rows()
+            if not rows:
+                return
+            atomic_write_text(self.json_path, json.dumps(rows, indent=2, default=str) + "\n")
+            atomic_write_text(self.csv_path, _csv_text(rows))
+
+    def _merge(self, current: Sequence[Any]) -> None:
+        """Take into the kept rows those of ``current`` (the file now) that other processes wrote: rows of keys this
+        run did not compute (the file's version replaces an older one of the same key) and rows without keys."""
+        mine_keys = {r.get("cell_key") for r in self.rows if r.get("cell_key")}
+        mine = {_content({**r, "reused": False}) for r in self.rows}
+        index = {_identity(r): i for i, r in enumerate(self._previous)}
+        for r in current:
+            if isinstance(r, dict) and r.get("cell_key") in mine_keys:
+                continue
+            content = _content(r)
+            if content in mine or content in self._stale:
+                continue
+            ident = _identity(r)
+            if ident in index:
+                self._previous[index[ident]] = r
+            else:
+                index[ident] = len(self._previous)
+                self._previous.append(r)
+
+
+# --- tables outside a ResultTable (benchmarks, tools) ----------------------------------------------------------------
+
+def write_table(rows: Sequence[Mapping[str, Any]], prefix: str | Path) -> tuple[Path, Path]:
+    """Write ``rows`` to ``{prefix}.csv`` and ``{prefix}.json`` (each atomically, as :class:`ResultTable` does);
+    returns both paths."""
+    if not rows:
+        raise ValueError(f"no rows to write to {prefix}")
+    prefix = Path(prefix)
+    csv_path, json_path = prefix.with_name(prefix.name + ".csv"), prefix.with_name(prefix.name + ".json")
+    rows = [plain(dict(r)) for r in rows]
+    atomic_write_text(csv_path, _csv_text(rows))
+    atomic_write_text(json_path, json.dumps(rows, indent=2, default=str))
+    return csv_path, json_path
+
+
+def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None,
+                 floatfmt: str = ".4g") -> str:
+    """An aligned plain-text table of ``rows`` (``columns`` picks and orders them)."""
+    columns = list(columns or dict.fromkeys(k for r in rows for k in r))
+
+    def cell(v: Any) -> str:
+        return format(v, floatfmt) if isinstance(v, float) else ("-" if v is None else str(v))
+
+    cells = [[cell(r.get(c)) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(columns, widths))]
+    lines += ["  ".join(v.rjust(w) for v, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
+def ddim_convention(row: Mapping[str, Any]) -> str | None:
+    """The DDIM convention that made a result row's samples (``ddim_eps``: ``raw`` or ``from_x1``) for a ``ddim``
+    row, else ``None``: the two conventions sample differently, so tables and plots keep them apart."""
+    return row.get("ddim_eps") if row.get("solver") == "ddim" else None
+
+
+#: the fields of a row that say which weights and which evaluation made it (beyond the spec's fields)
+_RUN_IDENTITY = ("weights_sha256", "checkpoint", "step", "method", "num_samples", "reference")
+
+
+def identity_fields() -> tuple[str, ...]:
+    """The fields that make a row's samples: which weights and evaluation (``weights_sha256``, ``checkpoint``, ...)
+    and every field of :class:`gf.sampling.SampleSpec` (from the sampler registry, so a new sampler option is in
+    it). Rows that agree on all of them but the seed are repeats of one cell (the spread of its sampling noise)."""
+    from gf.sampling import spec_field_names
+
+    return _RUN_IDENTITY + tuple(spec_field_names())
+
+
+def row_identity(row: Mapping[str, Any], ignore: Sequence[str] = ()) -> tuple:
+    """The values of :func:`identity_fields` in ``row`` (each option's row default where absent, so a row written
+    before an option existed matches one that has its default), without the ``ignore`` d ones."""
+    from gf.sampling import row_value
+
+    return tuple(str(row_value(row, k)) for k in identity_fields() if k not in ignore)

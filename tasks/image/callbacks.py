@@ -12,7 +12,7 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from gf.evaluation import PeriodicEval, SampleSpec, require_reference_images
 from gf.plotting import plot_samples
 from gf.precision import check_precision
-from gf.sampling import sample_sweep, sweep_batches
+from gf.evaluation.sweep import sample_sweep, sweep_batches
 
 __all__ = ["SampleGridCallback", "FIDCallback", "image_grid"]
 
@@ -35,7 +35,7 @@ class SampleGridCallback(PeriodicEval):
     columns per weight) to TensorBoard and to ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
 
     ``weights`` (``ema``, the default, or ``raw``: :class:`gf.evaluation.PeriodicEval`). ``precision`` (``"32"``,
-    ``"bf16"``; default: the module's ``sample_precision``) is the grid's sampling precision (:mod:`gf.precision`).
+    ``"bf16"``; default: the module's ``sampling.precision``) is the grid's sampling precision (:mod:`gf.precision`).
     FID during training is :class:`FIDCallback`.
     """
 

@@ -28,15 +28,11 @@ from pathlib import Path
 
 import torch
 
-from gf.distributed import current, gather_to_rank0
-from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, datamodule_from_checkpoint,
-                           default_out, provenance, require_reference_images, sampling_specs)
-from gf.evaluation.arguments import check_sampler_options
-from gf.evaluation.spec import noise_fields
-from gf.evaluation.data import ReferenceImages
-from gf.results import ddim_convention, format_table, row_identity
-from gf.sampling import load_module, resolve_checkpoint, sweep_batches
-from gf.tasks import Task
+from gf.evaluation.data import ReferenceImages, datamodule_from_checkpoint, require_reference_images
+from gf.evaluation.sweep import sweep_batches
+from gf.evaluation.table import ResultTable, row_identity
+from gf.evaluation.task import Cell, EvaluationTask
+from gf.sampling import all_options, reads, row_value
 from tasks.image.classifier import load_classifier
 from tasks.image.metrics import (ClassifierFeatures, FeatureMoments, InceptionFeatures, agreement_counts,
                                  file_digest, frechet_distance, read_stats_file, reference_stats)
@@ -84,15 +80,18 @@ def _data_overrides(items: list[str] | None) -> dict:
     return out
 
 
-class ImageTask(Task):
+class ImageTask(EvaluationTask):
     description = ("FID / domain FD / class agreement of class-conditional image checkpoints over guidance x NFE "
                    "(fig:imagenet64).")
+    guidance_default = [1.0, 1.5, 2.0, 3.0]
+    guidance_help = "; default 1,1.5,2,3"
+    several_checkpoints = True
+    batch_size_default = 250
+    columns = ["method", "solver", "steps", "nfe", "guidance", "temperature", *METRICS, "reused"]
+    row_columns = ["method", "solver", "steps", "nfe", "guidance", "temperature", *METRICS]
 
     @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        add_eval_arguments(parser, several_checkpoints=True)
-        add_sampler_arguments(parser, guidance_default=[1.0, 1.5, 2.0, 3.0],
-                              guidance_help="; default 1,1.5,2,3")
+    def add_task_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--num-samples", type=int, default=1000, help="samples per cell, classes balanced "
                                                                            "(default 1000; the paper's FID: 50000)")
         parser.add_argument("--metrics", default="fd,agreement", help=f"comma-separated subset of {','.join(METRICS)} "
@@ -115,148 +114,125 @@ class ImageTask(Task):
         parser.add_argument("--data-arg", action="append", default=None, metavar="KEY=VALUE",
                             help="replace an init argument of the checkpoint's DataModule (e.g. root=DIR for data "
                                  "that moved since training); repeatable")
-        parser.add_argument("--batch-size", type=int, default=250, help="samples per sampling batch (default 250)")
 
     # ------------------------------------------------------------------------------------------------------------
-    def run(self, args: argparse.Namespace) -> list[dict]:
-        metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
-        unknown = sorted(set(metrics) - set(METRICS))
-        if unknown or not metrics:
+    def setup(self) -> None:
+        args = self.args
+        self.metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
+        unknown = sorted(set(self.metrics) - set(METRICS))
+        if unknown or not self.metrics:
             raise ValueError(f"--metrics: unknown metric(s) {unknown}; choose from {', '.join(METRICS)}")
-        items = []
-        for item in [c.strip() for c in args.ckpt.split(",") if c.strip()]:
-            path, _, own = item.partition("@")
-            items.append((resolve_checkpoint(path), [s for s in own.split("+") if s] if own else None))
-        if not items:
-            raise ValueError(f"--ckpt {args.ckpt!r} names no checkpoint")
-        # the sampler options against every solver any checkpoint uses (one checkpoint's own solvers may not read
-        # an option another's do); the checkpoints' defaults count when --solver is not given
-        every = sorted({s for _, own in items for s in (own or args.solver or [])}) or None
-        self._checked = every is not None and all(own or args.solver for _, own in items)
-        if self._checked:
-            check_sampler_options(args, every)
-        self.ctx = ctx = current()
-        device = ctx.resolve_device(args.device)
-        classifier = None
-        if {"fd", "agreement"} & set(metrics):
-            classifier = Path(args.classifier) if args.classifier else default_classifier()
-            if not classifier.is_file():
-                raise FileNotFoundError(f"--classifier {classifier}: no such file (train one with "
+        self.classifier = self.extractors = self.judge = None
+        if {"fd", "agreement"} & set(self.metrics):
+            self.classifier = Path(args.classifier) if args.classifier else default_classifier()
+            if not self.classifier.is_file():
+                raise FileNotFoundError(f"--classifier {self.classifier}: no such file (train one with "
                                         "tools/train_classifier.py, or use --metrics fid)")
-        extractors = {}
-        if "fid" in metrics:
-            extractors["fid"] = InceptionFeatures(args.inception).to(device)
-        if "fd" in metrics:
-            extractors["fd"] = ClassifierFeatures(classifier).to(device)
-        judge = load_classifier(classifier)[0].to(device) if "agreement" in metrics else None
-        out = default_out(items[0][0], "image", args.out)
-        table = ResultTable(out, resume=args.resume, ctx=ctx)
-        for ckpt, own_solvers in items:
-            self._evaluate_checkpoint(ckpt, own_solvers, metrics, extractors, judge, classifier, table, device, args)
-        rows = table.rows
-        if ctx.is_main and rows:
-            table.write()
-            metric = "fid" if "fid" in metrics else ("fd" if "fd" in metrics else "agreement")
-            plot_sweep(table.all_rows(), out, metric=metric)
-            cols = ["method", "solver", "steps", "nfe", "guidance", "temperature"] + [m for m in METRICS if m in metrics]
-            print(format_table(rows, cols + ["reused"]))
-            print(f"gf evaluate --task image: {len(rows)} rows in {table.json_path} and {table.csv_path}")
-        return rows
 
-    def _references(self, ckpt, dm: ReferenceImages, extractors, args, device) -> tuple[dict, str | None, dict]:
+    def _load_judges(self) -> None:
+        """The feature extractors and the agreement classifier, once (after the checkpoints are found)."""
+        self.extractors = {}
+        if "fid" in self.metrics:
+            self.extractors["fid"] = InceptionFeatures(self.args.inception).to(self.device)
+        if "fd" in self.metrics:
+            self.extractors["fd"] = ClassifierFeatures(self.classifier).to(self.device)
+        if "agreement" in self.metrics:
+            self.judge = load_classifier(self.classifier)[0].to(self.device)
+
+    def _references(self, dm: ReferenceImages) -> tuple[dict, str | None, dict]:
         """Reference ``(mu, sigma, n)`` per extractor (on rank 0), the reference's description for the rows, and
         the references' identities for the cell keys (data fingerprint; a statistics file's content hash). The data
         are read only for the extractors that need them (``--ref-stats`` FID needs none)."""
-        from tasks.image.metrics import file_digest
-
-        ctx = self.ctx
+        args = self.args
         refs, descs, ids = {}, [], {}
         data_desc = None
-        for name, ext in extractors.items():
+        for name, ext in self.extractors.items():
             if name == "fid" and args.ref_stats:
-                refs[name] = read_stats_file(args.ref_stats, ext, progress=not args.no_progress) if ctx.is_main else None
+                refs[name] = (read_stats_file(args.ref_stats, ext, progress=not args.no_progress) if self.ctx.is_main
+                              else None)
                 ids[name] = f"{Path(args.ref_stats).name}:{file_digest(args.ref_stats)}"
-                descs.append(Path(args.ref_stats).name if len(extractors) == 1 else f"fid: {Path(args.ref_stats).name}")
+                descs.append(Path(args.ref_stats).name if len(self.extractors) == 1 else
+                             f"fid: {Path(args.ref_stats).name}")
                 continue
             if data_desc is None:
                 data_desc = f"{dm.reference_fingerprint(args.ref_split, args.ref_num)}[:{args.ref_num or 'all'}]"
             refs[name] = reference_stats(ext, dm, args.ref_split, args.ref_num, cache_dir(args.ref_cache),
-                                         progress=not args.no_progress, ctx=ctx, device=device)
+                                         progress=not args.no_progress, ctx=self.ctx, device=self.device)
             ids[name] = data_desc
-            descs.append(data_desc if len(extractors) == 1 else f"{name}: {data_desc}")
+            descs.append(data_desc if len(self.extractors) == 1 else f"{name}: {data_desc}")
         return refs, ("; ".join(descs) or None), ids
 
-    def _evaluate_checkpoint(self, ckpt: Path, own_solvers, metrics, extractors, judge, classifier, table, device,
-                             args) -> None:
-        ctx = self.ctx
-        module = load_module(ckpt, device=device)
-        prov = provenance(module, ckpt)
-        method = method_name(module)
-        dm = require_reference_images(datamodule_from_checkpoint(ckpt, _data_overrides(args.data_arg)), str(ckpt))
-        num_classes = int(dm.num_classes)
-        if judge is not None and judge.num_classes != num_classes:
-            raise ValueError(f"--classifier {classifier} knows {judge.num_classes} classes but {ckpt}'s data has "
-                             f"{num_classes}: fd and agreement need a classifier of the same data (or use --metrics "
-                             "fid)")
-        refs, ref_desc, ref_ids = self._references(ckpt, dm, extractors, args, device)
-        labels = torch.arange(args.num_samples) % num_classes
-        sampler_args = argparse.Namespace(**vars(args))
-        if own_solvers:
-            sampler_args.solver = own_solvers
+    def cells(self):
+        if self.extractors is None:
+            self._load_judges()
+        self.method = method_name(self.module)
+        dm = require_reference_images(datamodule_from_checkpoint(self.ckpt, _data_overrides(self.args.data_arg)),
+                                      str(self.ckpt))
+        self.num_classes = int(dm.num_classes)
+        if self.judge is not None and self.judge.num_classes != self.num_classes:
+            raise ValueError(f"--classifier {self.classifier} knows {self.judge.num_classes} classes but {self.ckpt}'s "
+                             f"data has {self.num_classes}: fd and agreement need a classifier of the same data (or "
+                             "use --metrics fid)")
+        self.refs, reference, ref_ids = self._references(dm)
+        self.labels = torch.arange(self.args.num_samples) % self.num_classes
         # what the metrics were computed with: each extractor's file and reference, the agreement classifier
-        judges = {name: [ext.name, ext.digest, ref_ids[name]] for name, ext in extractors.items()}
-        if judge is not None:
-            judges["agreement"] = [str(classifier.name), file_digest(classifier)]
-        for base in sampling_specs(sampler_args, module, announce=ctx.is_main, check=not self._checked):
-            specs = [base.replace(guidance=w) for w in args.guidance]
-            cell = {"task": "image", "num_samples": int(labels.numel()), **noise_fields(specs, args.batch_size, device)}
-            keys = [table.key(prov, s, **cell) for s in specs]
-            # a row is reused when it holds every metric asked for, each computed with the same extractor file and
-            # reference (a row of more metrics serves a run that asks for fewer)
-            cached = table.lookup_all(keys, need=metrics, accept=lambda r: all(
-                (r.get("metrics_by") or {}).get(m) == judges[m] for m in metrics))
-            if cached is not None:
-                table.add_reused(cached)
-                continue
-            moments = [{name: FeatureMoments(ext.num_features) for name, ext in extractors.items()} for _ in specs]
-            agree = [[torch.zeros(num_classes, dtype=torch.long), torch.zeros(num_classes, dtype=torch.long)]
-                     for _ in specs]
-            nfe_counts: list[list[tuple[int, int]]] = [[] for _ in specs]
-            label = f"{method} {base.describe()}"
-            for _, start, sols in sweep_batches(module, specs, labels, batch_size=args.batch_size, dist=ctx,
-                                                progress=False if args.no_progress else label):
-                for k, sol in enumerate(sols):
-                    x = sol.x
-                    for name, ext in extractors.items():
-                        moments[k][name].add(ext, x)
-                    if judge is not None:
-                        c, t = agreement_counts(judge, x, labels[start:start + x.shape[0]].to(x.device), 200)
-                        agree[k][0] += c.cpu()
-                        agree[k][1] += t.cpu()
-                    nfe_counts[k].append((sol.nfe, x.shape[0]))
-            parts = gather_to_rank0((moments, agree, nfe_counts), ctx)
-            if parts is None:
-                continue
-            for k, spec in enumerate(specs):
-                counts = [c for p in parts for c in p[2][k]]
-                n = sum(m for _, m in counts)
-                nfe = counts[0][0] if len({c for c, _ in counts}) == 1 else sum(c * m for c, m in counts) / n
-                row = {"method": method, "nfe": nfe, **spec.fields(), **prov, **cell, "reference": ref_desc,
-                       "metrics_by": judges}
+        self.judged_by = {name: [ext.name, ext.digest, ref_ids[name]] for name, ext in self.extractors.items()}
+        if self.judge is not None:
+            self.judged_by["agreement"] = [str(self.classifier.name), file_digest(self.classifier)]
+        for specs in self.sweeps():
+            yield Cell(specs, {"num_samples": int(self.labels.numel())},
+                       info={"reference": reference, "metrics_by": self.judged_by},
+                       label=f"{self.method} {specs[0].describe()}")
+
+    def reusable(self, row: dict) -> bool:
+        # a row holding every metric asked for, each computed with the same extractor file and reference (a row of
+        # more metrics serves a run that asks for fewer)
+        return all(m in row and (row.get("metrics_by") or {}).get(m) == self.judged_by[m] for m in self.metrics)
+
+    def measure(self, cell: Cell) -> list[dict] | None:
+        specs, labels, extractors, judge = cell.specs, self.labels, self.extractors, self.judge
+        moments = [{name: FeatureMoments(ext.num_features) for name, ext in extractors.items()} for _ in specs]
+        agree = [[torch.zeros(self.num_classes, dtype=torch.long), torch.zeros(self.num_classes, dtype=torch.long)]
+                 for _ in specs]
+        nfe_counts: list[list[tuple[int, int]]] = [[] for _ in specs]
+        for _, start, sols in sweep_batches(self.module, specs, labels, batch_size=self.batch_size(), dist=self.ctx,
+                                            progress=self.bar_label(cell.label)):
+            for k, sol in enumerate(sols):
+                x = sol.x
                 for name, ext in extractors.items():
-                    merged = FeatureMoments.merged([p[0][k][name] for p in parts])
-                    row[name] = frechet_distance(ext, refs[name], merged)
-                    row[f"{name}_extractor"] = ext.name
+                    moments[k][name].add(ext, x)
                 if judge is not None:
-                    correct = sum(p[1][k][0] for p in parts)
-                    total = sum(p[1][k][1] for p in parts)
-                    row["agreement"] = float(correct.sum() / total.sum())
-                    row["agreement_per_class"] = [float(c / t) if t else float("nan")
-                                                  for c, t in zip(correct.tolist(), total.tolist())]
-                    row["classifier"] = str(classifier)
-                table.add(row, key=keys[k])
-                print(format_table([row], ["method", "solver", "steps", "nfe", "guidance", "temperature"]
-                                   + [m for m in METRICS if m in row]), flush=True)
+                    c, t = agreement_counts(judge, x, labels[start:start + x.shape[0]].to(x.device), 200)
+                    agree[k][0] += c.cpu()
+                    agree[k][1] += t.cpu()
+                nfe_counts[k].append((sol.nfe, x.shape[0]))
+        parts = self.gather_to_main((moments, agree, nfe_counts))
+        if parts is None:
+            return None
+        rows = []
+        for k in range(len(specs)):
+            counts = [c for p in parts for c in p[2][k]]
+            n = sum(m for _, m in counts)
+            nfe = counts[0][0] if len({c for c, _ in counts}) == 1 else sum(c * m for c, m in counts) / n
+            row = {"method": self.method, "nfe": nfe}
+            for name, ext in extractors.items():
+                merged = FeatureMoments.merged([p[0][k][name] for p in parts])
+                row[name] = frechet_distance(ext, self.refs[name], merged)
+                row[f"{name}_extractor"] = ext.name
+            if judge is not None:
+                correct = sum(p[1][k][0] for p in parts)
+                total = sum(p[1][k][1] for p in parts)
+                row["agreement"] = float(correct.sum() / total.sum())
+                row["agreement_per_class"] = [float(c / t) if t else float("nan")
+                                              for c, t in zip(correct.tolist(), total.tolist())]
+                row["classifier"] = str(self.classifier)
+            rows.append(row)
+        return rows
+
+    def finish(self, table: ResultTable, name) -> None:
+        metric = "fid" if "fid" in self.metrics else ("fd" if "fd" in self.metrics else "agreement")
+        plot_sweep(table.all_rows(), table.out, metric=metric)
+        print(f"gf evaluate --task image: {len(table.rows)} rows in {table.json_path} and {table.csv_path}")
 
 
 # --- tables and figures --------------------------------------------------------------------------------------------
@@ -272,20 +248,36 @@ def lowest_seed(rows: list[dict]) -> list[dict]:
 
 
 def series(row: dict) -> tuple:
-    """A plotted series: method, solver and training step, a DDIM row's convention (``ddim_eps``), a path sampler's
-    clipping and temperature, and the SDE's diffusion coefficient: what changes its samples besides w and NFE."""
-    path_sampler = row["solver"] in ("ancestral", "ddpm", "ddim", "sde")
-    return (row["method"], row["solver"], ddim_convention(row),
-            (row.get("clip_x1") or "none") if path_sampler else None, row.get("step"), row.get("temperature"),
-            row.get("sde_diffusion"))
+    """A plotted series: method, training step, solver and every option the solver reads (from the sampler
+    registry: a DDIM row's convention, a path sampler's clipping and temperature, the SDE's coefficient, the time
+    grid, ...): what changes its samples besides w and NFE."""
+    try:
+        read = reads(row["solver"])
+    except ValueError:  # a row of a sampler this code does not have
+        read = ()
+    declared = all_options()
+    options = tuple((n, row_value(row, n)) for n in read
+                    if (row_value(row, n) is not None or declared[n].nullable)
+                    and not (declared[n].omit_default and row_value(row, n) == declared[n].default))
+    return (row["method"], row.get("step"), row["solver"], options)
 
 
 def series_label(key: tuple) -> str:
-    method, solver, ddim_eps, clip, step, temperature, diffusion = (tuple(key) + (None, None))[:7]
-    parts = [solver] + ([ddim_eps] if ddim_eps else []) + ([f"clip {clip}"] if clip is not None else [])
-    parts += [f"T {temperature:g}"] if isinstance(temperature, (int, float)) else []
-    parts += [f"w(t) {diffusion}"] if diffusion else []
-    return f"{method} ({', '.join(map(str, parts))})" + (f" step {step}" if step is not None else "")
+    """``DDPM (ddim, from_x1, clip 1.0) step 6000``: an option by its short name (``T``, ``clip``, ``w(t)``,
+    ``grid``), a choice without one by its value, any other only where it is not its default."""
+    method, step, solver, options = key
+    declared = all_options()
+    parts = [solver]
+    for name, value in options:
+        opt = declared.get(name)
+        shown = "none" if value is None else str(value)
+        if opt is None or opt.short is not None:
+            parts.append(f"{opt.short if opt is not None else name} {shown}")
+        elif opt.choices is not None:
+            parts.append(shown)
+        elif value != opt.default:
+            parts.append(f"{name} {shown}")
+    return f"{method} ({', '.join(parts)})" + (f" step {step}" if step is not None else "")
 
 
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:

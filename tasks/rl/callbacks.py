@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from gf.evaluation import PeriodicEval
-from gf.schedules import parse_guidance
+from gf.guidance.schedules import parse_guidance
 from tasks.rl.planner import PlanSettings
 
 __all__ = ["RolloutEvalCallback"]

@@ -32,13 +32,10 @@ import sys
 import numpy as np
 import torch
 
-from gf.distributed import DistContext, current, gather_ordered, split_indices
-from gf.evaluation import ResultTable, add_eval_arguments, add_sampler_arguments, default_out, provenance, sampling_specs
+from gf.distributed import DistContext, gather_ordered, split_indices
+from gf.evaluation.task import Cell, EvaluationTask
 from gf.parsing import float_list
-from gf.results import format_table
-from gf.sampling import load_module, resolve_checkpoint
 from gf.seeds import eval_seed
-from gf.tasks import Task
 from tasks.rl.planner import PlanSettings, Planner
 from tasks.rl.rollout import episode_seeds, rollout
 
@@ -143,16 +140,18 @@ def _method(module) -> str:
     return "diffusion" if isinstance(module, DiffusionModule) else "flow"
 
 
-class RLTask(Task):
+class RLTask(EvaluationTask):
     description = ("Roll out a return-conditioned planner (flow or diffusion) in MuJoCo and report the normalized "
                    "return per target return x guidance x sampler setting.")
+    guidance_help = "; default the paper's sweeps: 1,1.5,2,2.5 for flows, 1.8,2,2.2,2.4 for diffusion"
+    budgets = "steps"
+    starting_noise = "device"  # a plan's starting noise is drawn per chunk of episodes, on the model's device
+    columns = ["method", "rtg", "guidance", "solver", "steps", "noise_std", "temperature", "normalized_return_mean",
+               "normalized_return_se", "mean_length", "nfe_per_plan", "ms_per_plan", "dataset_normalized_return",
+               "reused"]
 
     @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        add_eval_arguments(parser)
-        add_sampler_arguments(parser, guidance_default=None, budgets="steps",
-                              guidance_help="; default the paper's sweeps: 1,1.5,2,2.5 for flows, 1.8,2,2.2,2.4 for "
-                                            "diffusion")
+    def add_task_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--env", default=None, help="gymnasium env id (default: the dataset's, e.g. Hopper-v5)")
         parser.add_argument("--episodes", type=int, default=20, help="episodes per setting, run in parallel")
         parser.add_argument("--envs", type=int, default=None,
@@ -170,65 +169,55 @@ class RLTask(Task):
         parser.add_argument("--ref-scores", choices=["d4rl", "minari"], default="d4rl",
                             help="reference scores for normalization (default D4RL's)")
 
-    def run(self, args: argparse.Namespace) -> list[dict]:
-        # under torchrun the chunks of episodes are split across the ranks; rank 0 summarizes and writes
-        ctx = current()
-        chunks = episode_chunks(args.episodes, args.envs)
-        envs = args.envs if len(chunks) > 1 else None  # --envs >= --episodes is the default: one chunk
-        if ctx.distributed and ctx.is_main and len(chunks) < ctx.world_size:
-            print(f"gf evaluate --task rl: {len(chunks)} chunk(s) of episodes for {ctx.world_size} ranks; pass "
-                  f"--envs K < --episodes so that every rank gets a chunk (--envs changes the results, the number "
-                  "of ranks does not)", file=sys.stderr)
-        ckpt = resolve_checkpoint(args.ckpt)
-        module = load_module(ckpt, device=ctx.resolve_device(args.device))
-        meta = getattr(module, "rl_meta", None)
+    def setup(self) -> None:
+        args, ctx = self.args, self.ctx
+        self.chunks = episode_chunks(args.episodes, args.envs)
+        self.envs = args.envs if len(self.chunks) > 1 else None  # --envs >= --episodes is the default: one chunk
+        if ctx.distributed and ctx.is_main and len(self.chunks) < ctx.world_size:
+            print(f"gf evaluate --task rl: {len(self.chunks)} chunk(s) of episodes for {ctx.world_size} ranks; pass "
+                  "--envs K < --episodes so that every rank gets a chunk (--envs changes the results, the number of "
+                  "ranks does not)", file=sys.stderr)
+
+    def batch_size(self) -> int:
+        return self.chunks[0][1]  # the episodes planned together
+
+    def cells(self):
+        args, meta = self.args, getattr(self.module, "rl_meta", None)
         if not meta:
-            raise ValueError(f"{ckpt} holds no RL metadata (the D4RLDataModule state in the checkpoint); train it "
-                             "with a tasks.rl planner on datamodules.d4rl.D4RLDataModule")
-        env_id = args.env or meta.get("env_id")
-        if not env_id:
+            raise ValueError(f"{self.ckpt} holds no RL metadata (the D4RLDataModule state in the checkpoint); train "
+                             "it with a tasks.rl planner on datamodules.d4rl.D4RLDataModule")
+        self.env_id = args.env or meta.get("env_id")
+        if not self.env_id:
             raise ValueError("the checkpoint names no env id; pass --env")
-        refs = reference_scores(meta, args.ref_scores)
+        self.refs = refs = reference_scores(meta, args.ref_scores)
         if refs is None:
-            raise ValueError(f"no {args.ref_scores} reference scores for {env_id}")
-        method = _method(module)
+            raise ValueError(f"no {args.ref_scores} reference scores for {self.env_id}")
+        self.method = _method(self.module)
         data_raw = dataset_return(meta)
-        data_norm = (data_raw - refs[0]) / (refs[1] - refs[0])
-        prov = provenance(module, ckpt)
-        table = ResultTable(default_out(ckpt, "rl", args.out), resume=args.resume, ctx=ctx)
-        guidance = args.guidance or (DIFFUSION_GUIDANCE if method == "diffusion" else FLOW_GUIDANCE)
-        specs = sampling_specs(args, module, announce=ctx.is_main)
-        for rtg, w, base in itertools.product(args.rtg, guidance, specs):
+        self.dataset = {"dataset_normalized_return": (data_raw - refs[0]) / (refs[1] - refs[0]),
+                        "dataset_raw_return": data_raw, "ref_min": refs[0], "ref_max": refs[1], "note": V5_NOTE}
+        guidance = args.guidance or (DIFFUSION_GUIDANCE if self.method == "diffusion" else FLOW_GUIDANCE)
+        for rtg, w, base in itertools.product(args.rtg, guidance, self.specs()):
             spec = base.replace(guidance=w)
-            settings = PlanSettings(spec=spec, rtg=rtg, replan_every=args.replan_every, warm_start=args.warm_start)
-            cell = {"task": "rl", "env": env_id, "episodes": args.episodes, "rtg": rtg,
-                    "replan_every": args.replan_every, "warm_start": args.warm_start,
-                    "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores, "envs": envs,
-                    # the plans' noise (starting and injected) is drawn on the model's device
-                    "noise_device": next(module.parameters()).device.type}
-            key = table.key(prov, spec, **cell)
-            reused = table.lookup(key)
-            if reused is not None:
-                table.add_reused([reused])
-                continue
-            label = f"rtg {rtg} {spec.describe()}"
-            m = evaluate_settings(module, settings, env_id, args.episodes, args.seed, args.max_episode_steps,
-                                  progress=False if args.no_progress else label, envs=envs, dist=ctx)
-            if m is None:  # not rank 0: its chunks went to rank 0
-                continue
-            row = {"method": method, **spec.fields(), **cell, **summarize(m["returns"], refs),
-                   "nfe_per_plan": m["nfe_per_plan"], "ms_per_plan": m["ms_per_plan"], "plans": m["plans"],
-                   "env_steps_per_s": m["env_steps_per_s"], "mean_length": float(np.mean(m["lengths"])),
-                   "dataset_normalized_return": data_norm, "dataset_raw_return": data_raw,
-                   "ref_min": refs[0], "ref_max": refs[1], "note": V5_NOTE,
-                   "raw_returns": [round(float(r), 3) for r in m["returns"]],
-                   "lengths": [int(v) for v in m["lengths"]], **prov,
-                   "device": str(next(module.parameters()).device), "threads": torch.get_num_threads()}
-            table.add(row, key=key)
-        rows = table.rows
-        if ctx.is_main and rows:
-            print(format_table(rows, ["method", "rtg", "guidance", "solver", "steps", "noise_std", "temperature",
-                                      "normalized_return_mean", "normalized_return_se", "mean_length",
-                                      "nfe_per_plan", "ms_per_plan", "dataset_normalized_return", "reused"]))
-            print(f"normalized with {args.ref_scores} reference scores {refs}; {V5_NOTE}; rows in {table.json_path}")
-        return rows
+            yield Cell([spec], {"env": self.env_id, "episodes": args.episodes, "rtg": rtg,
+                                "replan_every": args.replan_every, "warm_start": args.warm_start,
+                                "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores,
+                                "envs": self.envs}, label=f"rtg {rtg} {spec.describe()}")
+
+    def measure(self, cell: Cell) -> list[dict] | None:
+        args, (spec,) = self.args, cell.specs
+        settings = PlanSettings(spec=spec, rtg=cell.fields["rtg"], replan_every=args.replan_every,
+                                warm_start=args.warm_start)
+        m = evaluate_settings(self.module, settings, self.env_id, args.episodes, args.seed, args.max_episode_steps,
+                              progress=self.bar_label(cell.label), envs=self.envs, dist=self.ctx)
+        if m is None:  # not rank 0: its chunks went to rank 0
+            return None
+        return [{"method": self.method, **summarize(m["returns"], self.refs), "nfe_per_plan": m["nfe_per_plan"],
+                 "ms_per_plan": m["ms_per_plan"], "plans": m["plans"], "env_steps_per_s": m["env_steps_per_s"],
+                 "mean_length": float(np.mean(m["lengths"])), **self.dataset,
+                 "raw_returns": [round(float(r), 3) for r in m["returns"]], "lengths": [int(v) for v in m["lengths"]],
+                 "threads": torch.get_num_threads()}]
+
+    def finish(self, table, name) -> None:
+        print(f"normalized with {self.args.ref_scores} reference scores {self.refs}; {V5_NOTE}; rows in "
+              f"{table.json_path}")

@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from gf.diffusion import DiffusionModule
 from gf.module import GuidedFlowModule
 from gf.paths import Scheduler
-from gf.solvers import Known
+from gf.sampling.ode import Known
 from tasks.rl.idm import InverseDynamics
 
 __all__ = ["PlannerParts", "FlowPlanner", "DiffusionPlanner", "first_state_known"]
@@ -205,9 +205,13 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         idm_hidden, idm_dropout, idm_lr: the inverse dynamics MLP (1024 units, dropout 0.1, Adam 1e-4).
         idm_pairs_per_window: train the IDM on this many random consecutive pairs of each window (``None``: all
             ``H - 1``, as Decision Diffuser; on a CPU the IDM on all pairs costs twice the planner's step).
-        train_time, loss_weighting: the training side (:mod:`gf.time_sampling`): ``knots:cosine:200`` with ``v``
+        train_time, loss_weighting: the training side (:mod:`gf.training.time_sampling`): ``knots:cosine:200`` with ``v``
             trains the flow on Decision Diffuser's noise levels with DDPM-v's loss weighting.
+
+    Its ``sampling`` default: Euler, 10 steps, ``w = 1.5``.
     """
+
+    sampling_defaults = {"solver": "euler", "steps": 10, "guidance": 1.5}
 
     def __init__(
         self,
@@ -219,23 +223,19 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float | str = 1.5,
-        sample_steps: int = 10,
-        sample_solver: str = "euler",
+        sampling: dict[str, Any] | None = None,
         idm_hidden: int = 1024,
         idm_dropout: float = 0.1,
         idm_lr: float = 1e-4,
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
-                         lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
-                         sample_precision=sample_precision, train_time=train_time, loss_weighting=loss_weighting)
+                         lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, nonfinite=nonfinite,
+                         compile=compile, train_time=train_time, loss_weighting=loss_weighting)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
 
 
@@ -243,8 +243,10 @@ class DiffusionPlanner(PlannerParts, DiffusionModule):
     """Decision Diffuser's planner: the same net predicting noise under a 200-step cosine DDPM schedule.
 
     Pass ``scheduler: gf.paths.CosineDiffusionScheduler`` (the configs do); sampling defaults to ancestral DDPM
-    over all its steps at temperature 0.5.
+    over all its steps at temperature 0.5, ``w = 2``.
     """
+
+    sampling_defaults = {"solver": "ddpm", "steps": 200, "guidance": 2.0, "temperature": 0.5}
 
     def __init__(
         self,
@@ -256,26 +258,17 @@ class DiffusionPlanner(PlannerParts, DiffusionModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float | str = 2.0,
-        sample_steps: int = 200,
-        sample_solver: str = "ddpm",
-        temperature: float = 0.5,
-        clip_x1: float | None = None,
+        sampling: dict[str, Any] | None = None,
         ode_t_max: float = 1.0 - 1e-4,
         prediction: str = "epsilon",
-        ddim_eps: str | None = None,
         idm_hidden: int = 1024,
         idm_dropout: float = 0.1,
         idm_lr: float = 1e-4,
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str | None = None,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
-                         lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver, temperature=temperature,
-                         clip_x1=clip_x1, ode_t_max=ode_t_max, prediction=prediction, ddim_eps=ddim_eps,
-                         nonfinite=nonfinite, compile=compile,
-                         sample_precision=sample_precision)
+                         lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, ode_t_max=ode_t_max,
+                         prediction=prediction, nonfinite=nonfinite, compile=compile)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)

@@ -2,8 +2,8 @@
 
 A plan is a normalized state sequence ``s_t..s_{t+H-1}`` sampled by ``algo:sampling_rl`` -- the guided field
 ``(1 - w) u(x) + w u(x | g)`` (``w = 1``: unguided) integrated from ``x0 ~ N(0, nu^2 I)``, or stepped on the path
-by a stochastic sampler (``ancestral``, ``sde``; :mod:`gf.stochastic`), with the current state held fixed through
-:class:`gf.solvers.Known` -- given the target return ``g`` (in the dataset's scaled units, e.g. 0.8 for hopper is a
+by a stochastic sampler (``ancestral``, ``sde``; :mod:`gf.sampling.path`), with the current state held fixed through
+:class:`gf.sampling.ode.Known` -- given the target return ``g`` (in the dataset's scaled units, e.g. 0.8 for hopper is a
 discounted return-to-go of 320). How to sample is the settings' :class:`gf.evaluation.SampleSpec`, passed to
 ``module.sample`` with every plan; nothing is set on the module. The action is ``a_t = IDM(s_t, s_hat_{t+1})``,
 clipped to the action space.
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gf.evaluation.spec import SampleSpec
+from gf.sampling.spec import SampleSpec
 from gf.seeds import generator
 from tasks.rl.module import first_state_known
 

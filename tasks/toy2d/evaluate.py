@@ -16,13 +16,8 @@ import argparse
 import torch
 
 from datamodules.toy2d import GaussianMixture2D
-from gf.distributed import current
-from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, datamodule_from_checkpoint,
-                           default_out, provenance, sampling_specs)
-from gf.evaluation.spec import noise_fields
-from gf.results import format_table
-from gf.sampling import load_module, resolve_checkpoint, sample_sweep
-from gf.tasks import Task
+from gf.evaluation.data import datamodule_from_checkpoint
+from gf.evaluation.task import Cell, EvaluationTask
 
 
 def mixture_of(ckpt, args) -> GaussianMixture2D:
@@ -48,46 +43,29 @@ def score(mixture: GaussianMixture2D, x: torch.Tensor, y: torch.Tensor) -> dict[
     return {"class_agreement": float(agree), "cond_log_lik": float(own), "mean_dist": sum(dists) / len(dists)}
 
 
-class Toy2DTask(Task):
+class Toy2DTask(EvaluationTask):
     description = "Score toy2d samples against the true Gaussian mixture (class agreement, log-likelihood)."
+    guidance_default = [1.0, 2.0, 3.0, 4.0]
+    guidance_help = "; default 1,2,3,4"
+    batch_size_default = 1024
+    columns = ["guidance", "solver", "steps", "nfe", "temperature", "class_agreement", "cond_log_lik", "mean_dist",
+               "reused"]
 
     @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        add_eval_arguments(parser)
-        add_sampler_arguments(parser, guidance_default=[1.0, 2.0, 3.0, 4.0], budgets="steps,nfe",
-                              guidance_help="; default 1,2,3,4")
+    def add_task_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--num-samples", type=int, default=2000, help="samples per component (default 2000)")
         parser.add_argument("--num-components", type=int, default=None, help="the mixture (default: the checkpoint's)")
         parser.add_argument("--radius", type=float, default=None)
         parser.add_argument("--std", type=float, default=None)
 
-    def run(self, args: argparse.Namespace) -> list[dict]:
-        ckpt = resolve_checkpoint(args.ckpt)
-        mixture = mixture_of(ckpt, args)
-        ctx = current()  # under torchrun the sampling batches are split across the ranks; rank 0 scores and writes
-        module = load_module(ckpt, device=ctx.resolve_device(args.device))
-        prov = provenance(module, ckpt)
-        table = ResultTable(default_out(ckpt, "toy2d", args.out), resume=args.resume, ctx=ctx)
-        y = torch.arange(mixture.num_components).repeat_interleave(args.num_samples)
-        cell = {"task": "toy2d", "num_samples": int(y.numel()), "mixture": [mixture.num_components, mixture.radius,
-                                                                             mixture.std]}
-        for base in sampling_specs(args, module, announce=ctx.is_main):
-            specs = [base.replace(guidance=w) for w in args.guidance]
-            keys = [table.key(prov, s, **cell, **noise_fields(specs, 1024, ctx.resolve_device(args.device)))
-                    for s in specs]
-            cached = table.lookup_all(keys)
-            if cached is not None:
-                table.add_reused(cached)
-                continue
-            res = sample_sweep(module, args.guidance, y, spec=base, dist=ctx,
-                               progress=False if args.no_progress else base.describe())
-            if res is None:
-                continue
-            for i, spec in enumerate(specs):
-                table.add({"nfe": res.nfe[i], **spec.fields(), **cell, **score(mixture, res.samples[i], y), **prov},
-                          key=keys[i])
-        rows = table.rows
-        if ctx.is_main and rows:
-            print(format_table(rows, ["guidance", "solver", "steps", "nfe", "temperature", "class_agreement",
-                                      "cond_log_lik", "mean_dist", "reused"]))
-        return rows
+    def cells(self):
+        self.mixture = m = mixture_of(self.ckpt, self.args)
+        self.labels = torch.arange(m.num_components).repeat_interleave(self.args.num_samples)
+        for specs in self.sweeps():  # every weight from the same noise
+            yield Cell(specs, {"num_samples": int(self.labels.numel()), "mixture": [m.num_components, m.radius, m.std]})
+
+    def measure(self, cell: Cell) -> list[dict] | None:
+        res = self.sweep(cell, self.labels)
+        if res is None:
+            return None
+        return [{"nfe": res.nfe[i], **score(self.mixture, res.samples[i], self.labels)} for i in range(len(cell.specs))]

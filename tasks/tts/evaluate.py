@@ -30,22 +30,19 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from gf.distributed import current, gather_ordered, split_indices
-from gf.evaluation import (ResultTable, add_eval_arguments, add_sampler_arguments, default_out, progress, provenance,
-                           sampling_specs)
+from gf.distributed import current
+from gf.evaluation.arguments import add_eval_arguments, add_sampler_arguments, sampling_specs
 from gf.evaluation.provenance import data_digest
-from gf.evaluation.spec import noise_fields
-from gf.results import format_table
-from gf.sampling import load_module, resolve_checkpoint
+from gf.evaluation.sweep import load_module, resolve_checkpoint
+from gf.evaluation.task import Cell, EvaluationTask, file_sha256
 from gf.seeds import eval_seed, generator
-from gf.tasks import Task
 
 __all__ = ["TTSTask", "EvalItem", "build_items", "prompt_cut"]
 
@@ -238,26 +235,56 @@ def _setting_tag(spec, several: bool) -> str:
     if not several:
         return f"w{w}"
     parts = [f"{spec.solver}{spec.steps if spec.steps is not None else ''}"]
-    if spec.fields()["temperature"] is not None:
+    if spec.fields().get("temperature") is not None:
         parts.append(f"T{spec.temperature:g}")
-    if spec.fields()["sde_diffusion"] is not None:
+    if spec.fields().get("sde_diffusion") is not None:
         parts.append(spec.sde_diffusion)
     if spec.fields().get("time_grid") is not None:
         parts.append(spec.time_grid.replace(":", ""))
     return "_".join(parts + [f"w{w}"])
 
 
-class TTSTask(Task):
+@dataclass
+class _Mode:
+    """What one mode's cells share: the items, the left-out utterances, the mel panels and (once) the floor."""
+
+    name: str
+    items: list[EvalItem]
+    skipped: list[str]
+    others: dict[int, EvalItem | None]
+    show: set[int]
+    floor: dict | None = None
+    panels: list = field(default_factory=list)
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def vocoder_identity(spec: str, vocoder) -> str:
+    """A vocoder in a key: ``griffinlim:N_ITER``, or the SHA-256 of a TorchScript vocoder's file (not its path)."""
+    from tasks.tts.vocoder import GriffinLimVocoder
+
+    return f"griffinlim:{vocoder.n_iter}" if isinstance(vocoder, GriffinLimVocoder) else f"sha256:{file_sha256(spec)}"
+
+
+class TTSTask(EvaluationTask):
     name = "tts"
     description = "Zero-shot TTS: WER vs guidance weight for continuation and text-only synthesis (tab:speech)."
     sample_description = ("Speak a text with a TTS checkpoint, optionally in the voice of an audio prompt (zero-shot): "
                           "a wav, its transcript file and its mel figure.")
+    guidance_default = [1.0, 1.4, 1.8, 2.2, 2.6, 3.0]
+    guidance_help = "; default 1,1.4,1.8,2.2,2.6,3"
+    budgets = "nfe"
+    batch_size_default = 8
+    batch_size_help = "utterances per synthesis batch"
+    starting_noise = "batch"  # drawn per batch of utterances (seeded by its first utterance), on the CPU
+    columns = _SUMMARY_COLUMNS
+    row_columns = [c for c in _SUMMARY_COLUMNS if c not in ("floor_raw", "n", "reused")]
 
     @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        add_eval_arguments(parser)
-        add_sampler_arguments(parser, guidance_default=[1.0, 1.4, 1.8, 2.2, 2.6, 3.0], budgets="nfe",
-                              guidance_help="; default 1,1.4,1.8,2.2,2.6,3")
+    def add_task_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--mode", default="continuation", help="continuation, text-only, or both comma-separated")
         parser.add_argument("--prompt-seconds", type=float, default=3.0, help="continuation prompt length (default 3)")
         parser.add_argument("--manifest", default=None, help="manifest to take the test utterances from "
@@ -270,28 +297,34 @@ class TTSTask(Task):
         parser.add_argument("--texts", default=None, help="a file of sentences (one a line) to speak instead; "
                                                           "prompts come from the split's speakers")
         parser.add_argument("--vocoder", default="griffinlim", help="griffinlim[:N_ITER] or a TorchScript vocoder path")
-        parser.add_argument("--batch-size", type=int, default=8, help="utterances per synthesis batch (default 8)")
         parser.add_argument("--duration-scale", type=float, default=1.0, help="multiply predicted durations")
         parser.add_argument("--asr-threads", type=int, default=1)
 
     # ----------------------------------------------------------------------------------------------- evaluate
-    def run(self, args: argparse.Namespace) -> list[dict]:
+    def setup(self) -> None:
+        self.modes = [m.strip() for m in self.args.mode.split(",") if m.strip()]
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            raise ValueError(f"--mode must be among {MODES}, got {self.args.mode!r}")
+        self.judge = None
+
+    def load(self, ckpt):
+        return load_tts_module(ckpt, self.device)
+
+    def out_path(self, table: str | None = None) -> Path:
+        return super().out_path(None if self.args.out and len(self.modes) == 1 else table)
+
+    def cells(self):
         from datamodules.mel import read_manifest
-        from tasks.tts.asr import WhisperJudge
         from tasks.tts.vocoder import load_vocoder
 
-        modes = [m.strip() for m in args.mode.split(",") if m.strip()]
-        bad = [m for m in modes if m not in MODES]
-        if bad or not modes:
-            raise ValueError(f"--mode must be among {MODES}, got {args.mode!r}")
-        ckpt = resolve_checkpoint(args.ckpt)
-        module = load_tts_module(ckpt, current().resolve_device(args.device))
-        specs = sampling_specs(args, module, announce=current().is_main)
+        args, module = self.args, self.module
         meta = module._meta()
         manifest = args.manifest or meta.get("manifest")
         if not manifest:
-            raise ValueError(f"{ckpt} records no manifest; pass --manifest")
-        everything = read_manifest(manifest, textgrid_dir=args.textgrid_dir or meta.get("textgrid_dir"))
+            raise ValueError(f"{self.ckpt} records no manifest; pass --manifest")
+        textgrid_dir = args.textgrid_dir or meta.get("textgrid_dir")
+        everything = read_manifest(manifest, textgrid_dir=textgrid_dir)
         heldout = set(meta.get("speakers_test") or []) if args.split == "test" else set()
         # the split's utterances; held-out speakers (the data module's heldout_speakers) are test speakers too
         utts = [u for u in everything if u.split == args.split or u.speaker in heldout]
@@ -307,184 +340,145 @@ class TTSTask(Task):
             texts = [line.strip() for line in path.read_text().splitlines() if line.strip()]
             if not texts:
                 raise ValueError(f"--texts {args.texts}: no sentences")
-        vocoder = load_vocoder(args.vocoder, module.frontend)
-        judge = WhisperJudge(cpu_threads=args.asr_threads)
-        prov = provenance(module, ckpt)
-        base_out = default_out(ckpt, "tts", args.out)
-        all_rows = []
-        for mode in modes:
-            out = base_out if args.out and len(modes) == 1 else base_out.with_name(f"{base_out.name}_{mode}")
-            cell = {"task": "tts", "mode": mode, "prompt_seconds": args.prompt_seconds if mode == "continuation" else
-                    None, "split": args.split, "manifest": str(manifest), "utterances": [u.id for u in utts],
-                    "texts": data_digest(texts), "vocoder": args.vocoder, "duration_scale": args.duration_scale,
-                    "batch_size": args.batch_size}
-            all_rows += self._evaluate_mode(module, ckpt, prov, utts, texts, mode, args, specs, vocoder, judge, out,
-                                            cell)
-        return all_rows
+        self.vocoder = load_vocoder(args.vocoder, module.frontend)
+        vocoder_file = None if args.vocoder.lower().startswith("griffinlim") else str(args.vocoder)
+        # the key holds what the rows are made of: the manifest's and a vocoder file's content (not their paths), the
+        # TextGrids and the alignments read from them, the utterances
+        fields = {"split": args.split, "manifest_sha256": file_sha256(manifest),
+                  "textgrid_dir": None if textgrid_dir is None else str(textgrid_dir), "texts": data_digest(texts),
+                  "vocoder": vocoder_identity(args.vocoder, self.vocoder), "duration_scale": args.duration_scale}
+        hidden = {"utterances": [u.id for u in utts],
+                  "alignments": data_digest([[u.id, u.phones, u.words] for u in utts])}
+        self.state = {}
+        for mode in self.modes:
+            items, skipped = build_items(module, utts, mode, args.prompt_seconds, texts)
+            if not items:
+                raise ValueError(f"no utterance can be evaluated in mode {mode!r}: " + "; ".join(skipped[:3]))
+            for s in skipped:
+                self.say(f"gf evaluate --task tts: left out {s}")
+            others = {}  # another speaker's prompt for every continuation item (the similarity baseline)
+            if mode == "continuation":
+                for it in items:
+                    cand = [o for o in items if o.voice != it.voice]
+                    others[it.index] = cand[it.index % len(cand)] if cand else None
+            show = {it.index for it in items[: min(2, len(items))]}  # the utterances in the mel figure
+            self.state[mode] = state = _Mode(mode, items, skipped, others, show)
+            mode_fields = {"mode": mode, **fields, "prompt_seconds": args.prompt_seconds if mode == "continuation"
+                           else None}
+            info = {"manifest": str(manifest), "vocoder_file": vocoder_file, "skipped": len(skipped)}
+            for spec in (s for sweep in self.sweeps() for s in sweep):
+                yield Cell([spec], mode_fields, hidden, info, table=mode, data=state,
+                           label=f"{mode} {spec.describe()}: synthesis, vocoder, ASR")
 
-    def _floor(self, module, items, mode, others, show, vocoder, judge, no_progress: bool) -> dict:
+    def _floor(self, state: _Mode) -> dict:
         """The ground truth through the same vocoder and ASR (and the raw audio), its speaker similarities and the
         mel panels; on rank 0 (``{}`` elsewhere)."""
         from datamodules.audio import load_audio
         from tasks.tts.asr import word_error_rate
-        from tasks.tts.similarity import speaker_similarity
 
-        ctx = current()
+        module, items, mode = self.module, state.items, state.name
         fe = module.frontend
         sr, hop = fe.sample_rate, fe.hop_length
         refs = [it.reference for it in items]
         local = []
-        mine = split_indices(len(items), ctx)
-        for k in progress(mine, desc=f"{mode}: ground truth through the vocoder and ASR", unit="utt",
-                          enabled=not no_progress):
+        for k in self.progress(self.split(len(items)), desc=f"{mode}: ground truth through the vocoder and ASR",
+                               unit="utt"):
             it = items[k]
             wav = load_audio(it.gt_audio, sr)
             mel = fe.mel(wav)
-            voc = vocoder(mel)
-            rec = {"hyp_v": judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr),
-                   "hyp_r": judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr),
-                   "mel": mel if it.index in show else None, "own": None, "other": None}
-            if mode == "continuation":
-                g = module.normalize(mel[it.gt_start_frame:])
-                rec["own"] = speaker_similarity(g, it.prompt.mel)
-                if others[it.index] is not None:
-                    rec["other"] = speaker_similarity(g, others[it.index].prompt.mel)
-            local.append(rec)
-        gt = gather_ordered(local, len(items), ctx)
+            voc = self.vocoder(mel)
+            local.append({"hyp_v": self.judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr),
+                          "hyp_r": self.judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr),
+                          "mel": mel if it.index in state.show else None,
+                          **self._similarities(state, it, module.normalize(mel[it.gt_start_frame:]))})
+        gt = self.gather(local, len(items))
         if gt is None:
             return {}
-        out = {"floor": word_error_rate(refs, [r["hyp_v"] for r in gt]),
-               "floor_raw": word_error_rate(refs, [r["hyp_r"] for r in gt]), "sim_gt_prompt": None,
-               "sim_gt_other": None,
-               "panels": [(f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", r["mel"].numpy())
-                          for it, r in zip(items, gt) if r["mel"] is not None]}
-        if mode == "continuation":
-            oth = [r["other"] for r in gt if r["other"] is not None]
-            out["sim_gt_prompt"] = float(np.mean([r["own"] for r in gt]))
-            out["sim_gt_other"] = float(np.mean(oth)) if oth else None
-        return out
+        state.panels += [(f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", r["mel"].numpy())
+                         for it, r in zip(items, gt) if r["mel"] is not None]
+        return {"floor": word_error_rate(refs, [r["hyp_v"] for r in gt]),
+                "floor_raw": word_error_rate(refs, [r["hyp_r"] for r in gt]),
+                "sim_gt_prompt": _mean(r["sim_p"] for r in gt), "sim_gt_other": _mean(r["sim_o"] for r in gt)}
 
-    def _evaluate_mode(self, module, ckpt, prov, utts, texts, mode, args, specs, vocoder, judge, out: Path,
-                       cell: dict) -> list[dict]:
-        """One mode's rows. Under ``torchrun`` the ground-truth utterances and, for every setting, the synthesis
-        batches (synthesis, vocoder, ASR, similarity) are split across the ranks, round-robin, and gathered on
-        rank 0, which computes WER and the means and writes every file; each batch's noise is seeded by its
-        position, so the results equal one process's (the timings aside)."""
-        from tasks.tts.asr import word_error_rate
+    @staticmethod
+    def _similarities(state: _Mode, it: EvalItem, mel: torch.Tensor) -> dict:
+        """A continuation's speaker similarity to its own prompt and to another voice's (``None`` in text-only)."""
         from tasks.tts.similarity import speaker_similarity
 
-        ctx = current()
+        other = state.others.get(it.index) if state.name == "continuation" else None
+        return {"sim_p": speaker_similarity(mel, it.prompt.mel) if state.name == "continuation" else None,
+                "sim_o": speaker_similarity(mel, other.prompt.mel) if other is not None else None}
+
+    def measure(self, cell: Cell) -> list[dict] | None:
+        """One setting of one mode. Under ``torchrun`` the ground-truth utterances and the synthesis batches
+        (synthesis, vocoder, ASR, similarity) are split across the ranks, round-robin, and gathered on rank 0, which
+        computes WER and the means and writes every file; each batch's noise is seeded by its position, so the
+        results equal one process's (the timings aside)."""
+        from tasks.tts.asr import WhisperJudge, word_error_rate
+
+        args, module, state, (spec,) = self.args, self.module, cell.data, cell.specs
+        if self.judge is None:
+            self.judge = WhisperJudge(cpu_threads=args.asr_threads)
+        if state.floor is None:
+            state.floor = self._floor(state) if all(it.gt_audio for it in state.items) else {}
+        items, mode, bs = state.items, state.name, self.batch_size()
         fe = module.frontend
         sr, hop = fe.sample_rate, fe.hop_length
-        items, skipped = build_items(module, utts, mode, args.prompt_seconds, texts)
-        if not items:
-            raise ValueError(f"no utterance can be evaluated in mode {mode!r}: " + "; ".join(skipped[:3]))
-        if ctx.is_main:
-            for s in skipped:
-                print(f"gf evaluate --task tts: left out {s}")
-        refs = [it.reference for it in items]
-        show = {it.index for it in items[: min(2, len(items))]}  # the utterances in the mel figure
-        # another speaker's prompt for every continuation item (the similarity baseline)
-        others = {}
-        if mode == "continuation":
-            for it in items:
-                cand = [o for o in items if o.voice != it.voice]
-                others[it.index] = cand[it.index % len(cand)] if cand else None
-        table = ResultTable(out, resume=args.resume, ctx=ctx)
-        settings = [base.replace(guidance=w) for base in specs for w in args.guidance]
-        device = next(module.parameters()).device
-        keys = [table.key(prov, spec, **{**cell, **noise_fields([spec], args.batch_size, device)})  # cell has the
-                for spec in settings]                                                       # batch size already
-        todo = []
-        for spec, key in zip(settings, keys):
-            reused = table.lookup(key)
-            if reused is not None:
-                table.add_reused([reused])
-            else:
-                todo.append((spec, key))
-        if not todo:  # every cell was computed before (--resume): show them, as a run that computes them does
-            print(format_table(table.rows, _SUMMARY_COLUMNS))
-            return table.rows
-        floor = {}
-        if all(it.gt_audio for it in items):
-            floor = self._floor(module, items, mode, others, show, vocoder, judge, args.no_progress)
-        panels: list[tuple[str, np.ndarray]] = list(floor.get("panels", []))
-        starts = list(range(0, len(items), args.batch_size))
-        for spec, key in todo:
-            tag = _setting_tag(spec, several=len(specs) > 1)
-            local = []
-            mine = split_indices(len(starts), ctx)
-            for b in progress(mine, desc=f"{mode} {spec.describe()}: synthesis, vocoder, ASR", unit="batch",
-                              enabled=not args.no_progress):
-                start = starts[b]
-                batch = items[start:start + args.batch_size]
-                g = generator(eval_seed(args.seed, "tts", start))
-                t0 = time.perf_counter()
-                res = module.synthesize([check_phones(module, it.text_phones, f"utterance {it.index}") for it in batch],
-                                        [it.prompt for it in batch], spec=spec, generator=g,
-                                        duration_scale=args.duration_scale)
-                if torch.cuda.is_available() and next(module.parameters()).is_cuda:
-                    torch.cuda.synchronize()
-                part = {"nfe": res.nfe, "synth_s": time.perf_counter() - t0, "voc_s": 0.0, "audio_s": 0.0, "utts": []}
-                for it, mel, tp in zip(batch, res.mels, res.prompt_frames):
-                    mel = mel.float().cpu()
-                    t1 = time.perf_counter()
-                    wav = vocoder(module.denormalize(mel))
-                    part["voc_s"] += time.perf_counter() - t1
-                    part["audio_s"] += (mel.shape[0] - tp) * hop / sr
-                    u = {"wav": wav, "tp": tp, "hyp": judge.transcribe(wav[tp * hop:].numpy(), sr),
-                         "sim_p": None, "sim_o": None, "mel": module.denormalize(mel) if it.index in show else None}
-                    if mode == "continuation":
-                        gen = mel[tp:]
-                        u["sim_p"] = speaker_similarity(gen, it.prompt.mel)
-                        if others[it.index] is not None:
-                            u["sim_o"] = speaker_similarity(gen, others[it.index].prompt.mel)
-                    part["utts"].append(u)
-                local.append(part)
-            parts = gather_ordered(local, len(starts), ctx)
-            if parts is None:  # not rank 0: its batches went to rank 0
-                continue
-            nfe = parts[-1]["nfe"]
-            synth_s = sum(p["synth_s"] for p in parts)
-            voc_s = sum(p["voc_s"] for p in parts)
-            audio_s = sum(p["audio_s"] for p in parts)
-            done = [u for p in parts for u in p["utts"]]
-            hyps = [u["hyp"] for u in done]
-            sims_p = [u["sim_p"] for u in done if u["sim_p"] is not None]
-            sims_o = [u["sim_o"] for u in done if u["sim_o"] is not None]
-            for it, u in zip(items, done):
-                tp = u["tp"]
-                _save_wav(out.parent / f"{out.name}_audio" / tag / f"{it.index:04d}.wav", u["wav"], sr,
-                          {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
-                           "prompt": it.prompt_audio_id, "scored_from_seconds": tp * hop / sr, "w": spec.label,
-                           "nfe": nfe, "sampler": spec.fields(),
-                           "note": "the wav holds the prompt and the continuation; ASR scored the audio "
-                                   "after scored_from_seconds against 'text'"})
-                if u["mel"] is not None:
-                    panels.append((f"{tag} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
-            row = {
-                "mode": mode, "w": spec.label, "wer": word_error_rate(refs, hyps), "floor": floor.get("floor"),
-                "floor_raw": floor.get("floor_raw"), "n": len(items), "words": sum(len(r.split()) for r in refs),
-                "nfe": nfe, **spec.fields(), "rtf": synth_s / max(audio_s, 1e-9),
-                "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
-                "sim_prompt": float(np.mean(sims_p)) if sims_p else None,
-                "sim_other": float(np.mean(sims_o)) if sims_o else None,
-                "sim_gt_prompt": floor.get("sim_gt_prompt"), "sim_gt_other": floor.get("sim_gt_other"),
-                **{k: v for k, v in cell.items() if k != "utterances"}, "skipped": len(skipped), **prov,
-                "device": str(next(module.parameters()).device),
-            }
-            table.add(row, key=key)
-            print(format_table([row], ["mode", "w", "solver", "nfe", "time_grid", "temperature", "wer", "floor", "rtf",
-                                       "rtf_vocoder", "sim_prompt", "sim_other"]), flush=True)
-        if not ctx.is_main:
-            return table.rows
-        _plot_mels(out.parent / f"{out.name}_mels.png", panels)
-        rows = table.rows
-        if mode == "continuation" and rows and rows[0].get("sim_prompt") is not None:
-            _plot_similarity(out.parent / f"{out.name}_similarity.png", [r for r in rows if r.get("sim_prompt")
-                                                                          is not None])
-        print(format_table(rows, _SUMMARY_COLUMNS))
-        return rows
+        out = self.out_path(mode)
+        tag = _setting_tag(spec, several=len(self.specs()) > 1)
+        starts = list(range(0, len(items), bs))
+        local = []
+        for b in self.progress(self.split(len(starts)), desc=cell.label, unit="batch"):
+            batch = items[starts[b]:starts[b] + bs]
+            g = generator(eval_seed(args.seed, "tts", starts[b]))
+            t0 = time.perf_counter()
+            res = module.synthesize([check_phones(module, it.text_phones, f"utterance {it.index}") for it in batch],
+                                    [it.prompt for it in batch], spec=spec, generator=g,
+                                    duration_scale=args.duration_scale)
+            if self.model_device.type == "cuda":
+                torch.cuda.synchronize()
+            part = {"nfe": res.nfe, "synth_s": time.perf_counter() - t0, "voc_s": 0.0, "audio_s": 0.0, "utts": []}
+            for it, mel, tp in zip(batch, res.mels, res.prompt_frames):
+                mel = mel.float().cpu()
+                t1 = time.perf_counter()
+                wav = self.vocoder(module.denormalize(mel))
+                part["voc_s"] += time.perf_counter() - t1
+                part["audio_s"] += (mel.shape[0] - tp) * hop / sr
+                part["utts"].append({"wav": wav, "tp": tp, "hyp": self.judge.transcribe(wav[tp * hop:].numpy(), sr),
+                                     "mel": module.denormalize(mel) if it.index in state.show else None,
+                                     **self._similarities(state, it, mel[tp:])})
+            local.append(part)
+        parts = self.gather(local, len(starts))
+        if parts is None:  # not rank 0: its batches went to rank 0
+            return None
+        nfe = parts[-1]["nfe"]
+        synth_s, voc_s, audio_s = (sum(p[k] for p in parts) for k in ("synth_s", "voc_s", "audio_s"))
+        done = [u for p in parts for u in p["utts"]]
+        for it, u in zip(items, done):
+            _save_wav(out.parent / f"{out.name}_audio" / tag / f"{it.index:04d}.wav", u["wav"], sr,
+                      {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
+                       "prompt": it.prompt_audio_id, "scored_from_seconds": u["tp"] * hop / sr, "w": spec.label,
+                       "nfe": nfe, "sampler": spec.fields(),
+                       "note": "the wav holds the prompt and the continuation; ASR scored the audio "
+                               "after scored_from_seconds against 'text'"})
+            if u["mel"] is not None:
+                state.panels.append((f"{tag} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
+        refs, floor = [it.reference for it in items], state.floor
+        return [{"mode": mode, "w": spec.label, "wer": word_error_rate(refs, [u["hyp"] for u in done]),
+                 "floor": floor.get("floor"), "floor_raw": floor.get("floor_raw"), "n": len(items),
+                 "words": sum(len(r.split()) for r in refs), "nfe": nfe, "rtf": synth_s / max(audio_s, 1e-9),
+                 "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
+                 "sim_prompt": _mean(u["sim_p"] for u in done), "sim_other": _mean(u["sim_o"] for u in done),
+                 "sim_gt_prompt": floor.get("sim_gt_prompt"), "sim_gt_other": floor.get("sim_gt_other")}]
+
+    def finish(self, table, name) -> None:
+        state, out = self.state[name], table.out
+        if all(r["reused"] for r in table.rows):  # --resume reused every row: the figures are the run's that made them
+            return
+        _plot_mels(out.parent / f"{out.name}_mels.png", state.panels)
+        rows = [r for r in table.rows if r.get("sim_prompt") is not None]
+        if name == "continuation" and rows:
+            _plot_similarity(out.parent / f"{out.name}_similarity.png", rows)
 
     # ----------------------------------------------------------------------------------------------- gf sample
     @classmethod
@@ -492,7 +486,7 @@ class TTSTask(Task):
         add_eval_arguments(parser, resume=False, out_help="output wav (default out.wav); the mel figure goes next to "
                                                           "it")
         add_sampler_arguments(parser, guidance_default=None, budgets="nfe",
-                              guidance_help="; one weight or schedule (default: the checkpoint's sample_guidance)")
+                              guidance_help="; one weight or schedule (default: the checkpoint's sampling.guidance)")
         parser.add_argument("--text", required=True, help="what to say")
         parser.add_argument("--prompt", default=None, help="a wav of the voice to continue (zero-shot)")
         parser.add_argument("--prompt-text", default=None, help="the prompt's transcript (needed with --prompt)")

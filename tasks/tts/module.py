@@ -35,7 +35,7 @@ from datamodules.audio import MelFrontend
 from datamodules.mel import PhoneVocab
 from gf.module import GuidedFlowModule
 from gf.paths import Scheduler
-from gf.schedules import GuidanceSchedule, weight_at
+from gf.guidance.schedules import GuidanceSchedule, weight_at
 from tasks.tts.duration import DurationPredictor
 
 __all__ = ["Prompt", "SynthesisOutput", "TTSFlowModule", "draw_frame_spans"]
@@ -99,13 +99,15 @@ class TTSFlowModule(GuidedFlowModule):
             synthesis is in the training distribution.
         mask_fraction: the masked span covers ``U(mask_fraction)`` of the frames (Voicebox: 70-100%).
         duration_*: the duration model's size; ``duration_weight`` scales its loss in the joint objective.
-        sample_steps, sample_solver, sample_time_grid, sample_temperature: defaults for synthesis (e.g. euler with
-            16 steps = 16 NFE on F5-TTS's sway grid ``sway:-1``, :mod:`gf.time_grids`; ``ancestral`` at temperature
-            0.5).
+        sampling: the default of synthesis (a :class:`gf.sampling.SampleSpec`'s fields; default midpoint, 16
+            steps; e.g. ``{solver: ancestral, steps: 16, temperature: 0.5, time_grid: "sway:-1"}``, F5-TTS's sway
+            grid, :mod:`gf.sampling.time_grids`).
         nonfinite: ``"error"`` or ``"skip"`` for a non-finite training loss (:class:`gf.module.GuidedFlowModule`).
         train_time, loss_weighting: the distribution of training times (e.g. ``logit_normal:0:1``, as F5-TTS) and
-            the loss weighting (:mod:`gf.time_sampling`).
+            the loss weighting (:mod:`gf.training.time_sampling`).
     """
+
+    sampling_defaults = {"solver": "midpoint", "steps": 16, "guidance": 1.0}
 
     def __init__(
         self,
@@ -122,22 +124,15 @@ class TTSFlowModule(GuidedFlowModule):
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
         data_shape: Sequence[int] | None = None,
-        sample_guidance: float | str = 1.0,
-        sample_steps: int = 16,
-        sample_solver: str = "midpoint",
+        sampling: dict[str, Any] | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
-        sample_precision: str | None = None,
         train_time: str = "uniform",
         loss_weighting: str = "none",
-        sample_time_grid: str = "uniform",
-        sample_temperature: float = 1.0,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
-                         lr_scheduler=lr_scheduler, data_shape=data_shape, sample_guidance=sample_guidance,
-                         sample_steps=sample_steps, sample_solver=sample_solver, nonfinite=nonfinite, compile=compile,
-                         sample_precision=sample_precision, train_time=train_time, loss_weighting=loss_weighting,
-                         sample_time_grid=sample_time_grid, sample_temperature=sample_temperature)
+                         lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, nonfinite=nonfinite,
+                         compile=compile, train_time=train_time, loss_weighting=loss_weighting)
         lo, hi = (float(v) for v in mask_fraction)
         if not 0.0 < lo <= hi <= 1.0:
             raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")
@@ -252,7 +247,7 @@ class TTSFlowModule(GuidedFlowModule):
         return flow
 
     def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
-        """Text-only synthesis of a batch's phone sequences (durations predicted), with the ``sample_*`` defaults."""
+        """Text-only synthesis of a batch's phone sequences (durations predicted), with the module's ``sampling``."""
         ids = [row[m].tolist() for row, m in zip(batch["phone_ids"], batch["phone_mask"])]
         out = self.synthesize(ids)
         return {"mels": out.mels, "durations": out.durations, "nfe": out.nfe, "id": batch.get("id")}
@@ -261,7 +256,7 @@ class TTSFlowModule(GuidedFlowModule):
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance) -> Tensor:
         """The guided field; at ``w = 0`` the null forward keeps the padding mask (``net(t, x, None)`` would not).
 
-        A schedule is read at ``t`` first (:func:`gf.schedules.weight_at`), so ``w(t) = 0`` keeps the mask too.
+        A schedule is read at ``t`` first (:func:`gf.guidance.schedules.weight_at`), so ``w(t) = 0`` keeps the mask too.
         """
         if isinstance(guidance, GuidanceSchedule):
             guidance = weight_at(guidance, t)

@@ -24,17 +24,22 @@ coordinates equal their values at every step and at the end.
 from __future__ import annotations
 
 import numbers
-from abc import ABC, abstractmethod
+from abc import abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import torch
 from torch import Tensor
+
+from gf.sampling import options as opt
+from gf.sampling.base import Sampler, SamplerOptions, SamplingProblem, register_sampler, samplers
 
 __all__ = [
     "Known",
     "ODESolution",
     "FixedStepSolver",
+    "AdaptiveSolver",
     "Euler",
     "Midpoint",
     "Heun",
@@ -84,7 +89,7 @@ class Known:
             return None
         if not isinstance(known, Known):
             if not (isinstance(known, (tuple, list)) and len(known) == 2):
-                raise TypeError(f"known must be a gf.solvers.Known or a (mask, values) pair, got {type(known).__name__}")
+                raise TypeError(f"known must be a gf.sampling.ode.Known or a (mask, values) pair, got {type(known).__name__}")
             known = cls(*known)
         known = known.to(like)
         try:
@@ -114,41 +119,58 @@ class ODESolution:
         return iter((self.x, self.nfe))
 
 
-class FixedStepSolver(ABC):
-    """An explicit one-step method ``x_{t+h} = step(f, t, x, h)`` with a fixed number of ``stages`` per step."""
+@dataclass(frozen=True)
+class GridOptions(SamplerOptions):
+    time_grid: str = opt.TIME_GRID()
 
-    name: str
-    stages: int
+
+class FixedStepSolver(Sampler):
+    """An explicit one-step method ``x_{t+h} = step(f, t, x, h)`` with a fixed number of ``stages`` per step; a new
+    one is a subclass with ``name``, ``stages``, ``order`` and ``step``, and :func:`register_sampler`."""
+
+    kind = "ode"
     order: int
+    Options = GridOptions
 
     @abstractmethod
     def step(self, f: VelocityFn, t: Tensor, x: Tensor, h: Tensor) -> Tensor:
         ...
 
+    def sample(self, problem: SamplingProblem) -> "ODESolution":
+        grid = problem.time_grid(self.options.time_grid)
+        return odeint(problem.velocity, problem.x0, method=self.name, steps=None if grid is not None else problem.steps,
+                      t_grid=grid, known=problem.known, return_trajectory=problem.return_trajectory)
 
+
+@register_sampler
 class Euler(FixedStepSolver):
     """``x + h f(t, x)``; order 1, 1 stage."""
 
     name, stages, order = "euler", 1, 1
+    description = "explicit Euler on the ODE of the guided field (1 NFE per step)"
 
     def step(self, f, t, x, h):
         return x + h * f(t, x)
 
 
+@register_sampler
 class Midpoint(FixedStepSolver):
     """``x + h f(t + h/2, x + h/2 f(t, x))``; order 2, 2 stages."""
 
     name, stages, order = "midpoint", 2, 2
+    description = "the explicit midpoint method (2 NFE per step)"
 
     def step(self, f, t, x, h):
         k1 = f(t, x)
         return x + h * f(t + h / 2, x + (h / 2) * k1)
 
 
+@register_sampler
 class Heun(FixedStepSolver):
     """Heun's (explicit trapezoidal) method ``x + h/2 (k1 + k2)``, ``k2 = f(t + h, x + h k1)``; order 2, 2 stages."""
 
     name, stages, order = "heun", 2, 2
+    description = "Heun's method (explicit trapezoidal, 2 NFE per step)"
 
     def step(self, f, t, x, h):
         k1 = f(t, x)
@@ -156,10 +178,12 @@ class Heun(FixedStepSolver):
         return x + (h / 2) * (k1 + k2)
 
 
+@register_sampler
 class RK4(FixedStepSolver):
     """The classical fourth-order Runge-Kutta method; order 4, 4 stages."""
 
     name, stages, order = "rk4", 4, 4
+    description = "the classical fourth-order Runge-Kutta method (4 NFE per step)"
 
     def step(self, f, t, x, h):
         k1 = f(t, x)
@@ -169,9 +193,65 @@ class RK4(FixedStepSolver):
         return x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-FIXED_STEP_SOLVERS: dict[str, FixedStepSolver] = {s.name: s for s in (Euler(), Midpoint(), Heun(), RK4())}
-ADAPTIVE_METHODS: tuple[str, ...] = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun")
-METHODS: tuple[str, ...] = tuple(FIXED_STEP_SOLVERS) + ADAPTIVE_METHODS
+@dataclass(frozen=True)
+class ToleranceOptions(SamplerOptions):
+    atol: float = opt.ATOL()
+    rtol: float = opt.RTOL()
+
+
+class AdaptiveSolver(Sampler):
+    """An adaptive method of ``torchdiffeq`` (``name`` is its ``method``): it chooses its own steps to meet
+    ``atol``/``rtol`` and reports the evaluations it made."""
+
+    kind = "ode"
+    stages = None
+    Options = ToleranceOptions
+
+    def sample(self, problem: SamplingProblem) -> "ODESolution":
+        return odeint(problem.velocity, problem.x0, method=self.name, known=problem.known, atol=self.options.atol,
+                      rtol=self.options.rtol, return_trajectory=problem.return_trajectory)
+
+
+for _method in ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun"):
+    register_sampler(type(_method.title().replace("_", ""), (AdaptiveSolver,),
+                          {"name": _method, "description": f"torchdiffeq's adaptive {_method} (atol/rtol)",
+                           "__module__": __name__}))
+
+
+class _SamplersOf(Mapping):
+    """A live view of the registered samplers of one family (``name -> instance`` or ``name -> class``)."""
+
+    def __init__(self, family: type, instances: bool) -> None:
+        self._family, self._instances = family, instances
+
+    def _names(self) -> list[str]:
+        return [n for n, c in samplers().items() if issubclass(c, self._family) and c.name == n]
+
+    def __getitem__(self, name: str):
+        if name not in self._names():
+            raise KeyError(name)
+        cls = samplers()[name]
+        return cls() if self._instances else cls
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    def __add__(self, other) -> tuple:
+        return tuple(self) + tuple(other)
+
+    def __repr__(self) -> str:
+        return repr(tuple(self))
+
+
+#: the registered fixed-step ODE methods, ``name -> solver`` (a live view of the registry)
+FIXED_STEP_SOLVERS: Mapping[str, FixedStepSolver] = _SamplersOf(FixedStepSolver, instances=True)
+#: the registered adaptive methods (a live view: ``name in ADAPTIVE_METHODS``, iteration)
+ADAPTIVE_METHODS: Mapping[str, type] = _SamplersOf(AdaptiveSolver, instances=False)
+#: every ODE method (fixed-step and adaptive)
+METHODS: Mapping[str, type] = _SamplersOf((FixedStepSolver, AdaptiveSolver), instances=False)
 
 
 def check_steps(steps, what: str = "steps") -> int:
@@ -191,7 +271,7 @@ def check_steps(steps, what: str = "steps") -> int:
 
 def check_method(method: str, extra: Sequence[str] = ()) -> str:
     """``method`` when it is a known solver (or in ``extra``); else a ``ValueError`` listing the known ones."""
-    known = tuple(extra) + METHODS
+    known = tuple(extra) + tuple(METHODS)
     if method not in known:
         kind = "solver" if extra else "ODE method"
         raise ValueError(f"unknown {kind} {method!r}; known solvers: {', '.join(known)}")

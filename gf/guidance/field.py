@@ -22,7 +22,7 @@ every :class:`gf.nets.VelocityNet` does, gets mixed batches in one forward: per-
 in training and the guided field as **one** batched forward of ``2B`` samples (conditional and
 null stacked). A plain ``net(t, x, cond)`` still works: its batches are split into a
 conditional and a null forward (:func:`call_net`). Either way one evaluation of the guided
-field counts as one function evaluation (see :mod:`gf.solvers`).
+field counts as one function evaluation (see :mod:`gf.sampling.ode`).
 
 Batched or two passes (``batched=``). One ``2B`` forward is not always the faster way to get both fields: on
 a CPU, once a ``B`` forward is big enough to keep the cores busy, the ``2B`` activations stop fitting the caches
@@ -48,7 +48,7 @@ from typing import Any, Callable, Iterator
 import torch
 from torch import Tensor, nn
 
-from gf.schedules import GuidanceSchedule, weight_at
+from gf.guidance.schedules import GuidanceSchedule, weight_at
 
 __all__ = [
     "sample_null_mask",
@@ -316,7 +316,7 @@ def guided_velocity(
     """The guided field ``(1 - w) u(t, x, null) + w u(t, x, cond)`` with ``w = guidance`` (``w = 1``: unguided).
 
     ``t`` is a scalar or ``(B,)`` tensor; ``guidance`` a float, a per-sample ``(B,)`` tensor or a
-    :class:`gf.schedules.GuidanceSchedule` ``w(t)``, evaluated at ``t``. With a scalar ``w = 1`` only the
+    :class:`gf.guidance.schedules.GuidanceSchedule` ``w(t)``, evaluated at ``t``. With a scalar ``w = 1`` only the
     conditional field is evaluated, with ``w = 0`` (or ``cond=None``) only the null one; otherwise both, from a
     single forward pass on ``2B`` stacked samples (``batched=True``), from two passes of ``B`` (``False``), or as
     :func:`choose_batched` decides (``"auto"``; ``None``: the process default, see the module docstring).
@@ -359,7 +359,7 @@ class GuidedField:
     """The guided field of one solve, ``field(t, x) = guided_velocity(net, t, x, cond, guidance, batched)``, with
     the part that does not change from one evaluation to the next (the stacked ``2B`` condition: one
     concatenation per tensor of the condition, per evaluation, in :func:`guided_velocity`) built once. A drop-in for ``lambda t, x: guided_velocity(...)`` in
-    :func:`gf.solvers.odeint` (``bench/sampler_overhead.py`` measures the two side by side).
+    :func:`gf.sampling.ode.odeint` (``bench/sampler_overhead.py`` measures the two side by side).
     """
 
     def __init__(self, net: Callable[..., Tensor], cond: Any, guidance: float | Tensor | GuidanceSchedule = 1.0,

@@ -36,16 +36,61 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 from torch import Tensor
 
+from gf.labels import exact_number
 from gf.paths import CosineDiffusionScheduler, Scheduler, time_at_log_snr
 
 __all__ = ["TimeGrid", "WarpedGrid", "UniformGrid", "SwayGrid", "SNRMatchedGrid", "parse_time_grid",
-           "time_grid_label"]
+           "time_grid_label", "check_time_grid"]
 
 GRID_SPECS = "'uniform', 'sway:S' (F5-TTS's sway sampling, -1 <= S <= 1) or 'snr-cosine:T' (a T-step DDPM's knots)"
+
+
+def check_time_grid(grid: Tensor | Sequence[float], what: str = "t_grid", increasing: bool = False) -> Tensor:
+    """``grid`` (as a tensor) if it is a grid a solve can run on, else a ``ValueError`` naming ``what``.
+
+    A grid is a 1-D sequence of at least 2 finite flow times in ``[0, 1]`` that ends at exactly ``1`` (the data end)
+    and has no point at ``t >= 1`` before its end: the path samplers divide by ``1 - t`` (a point at 1 before the end
+    made inf/NaN samples), and a grid that stops short of 1 returns noisy samples as if they were data. With
+    ``increasing`` the times must also increase strictly (the path samplers' rule). A grid in a low-precision dtype
+    can break this by rounding (``bfloat16`` holds no time between ``0.996`` and ``1``): the error says so."""
+    g = grid if isinstance(grid, Tensor) else torch.as_tensor(grid, dtype=torch.float64)
+    where = f"{what} ({g.dtype})" if isinstance(grid, Tensor) else what
+    if g.ndim != 1 or g.numel() < 2:
+        raise ValueError(f"{where}: a time grid is a 1-D sequence of at least 2 times, got shape {tuple(g.shape)}")
+    values = g.detach().to("cpu", torch.float64)
+    if not bool(torch.isfinite(values).all()):
+        raise ValueError(f"{where}: every time must be finite, got {_show(values)}")
+    if bool((values < 0).any()) or bool((values > 1).any()):
+        raise ValueError(f"{where}: times must lie in [0, 1] (0 noise, 1 data), got min {float(values.min())!r}, "
+                         f"max {float(values.max())!r}: {_show(values)}")
+    if float(values[-1]) != 1.0:
+        raise ValueError(f"{where}: must end at t = 1 (the data end), ends at {float(values[-1])!r}: {_show(values)}")
+    early = torch.nonzero(values[:-1] >= 1).flatten()
+    if early.numel():
+        i = int(early[0])
+        hint = (" (rounding to a low-precision dtype: give fewer steps or sample in float32)"
+                if g.dtype in (torch.float16, torch.bfloat16) else "")
+        raise ValueError(f"{where}: point {i} of {values.numel()} is t = {float(values[i])!r} >= 1 before the end; "
+                         f"only the last time may be 1{hint}: {_show(values)}")
+    if increasing and not bool((values[1:] > values[:-1]).all()):
+        i = int(torch.nonzero(values[1:] <= values[:-1]).flatten()[0])
+        raise ValueError(f"{where}: times must increase strictly, but t[{i + 1}] = {float(values[i + 1])!r} <= "
+                         f"t[{i}] = {float(values[i])!r}: {_show(values)}")
+    return g
+
+
+def _show(values: Tensor, limit: int = 8) -> str:
+    v = [float(x) for x in values.tolist()]
+    if len(v) <= limit:
+        return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+    half = limit // 2
+    return ("[" + ", ".join(f"{x:.6g}" for x in v[:half]) + ", ..., " + ", ".join(f"{x:.6g}" for x in v[-half:])
+            + f"] ({len(v)} times)")
 
 
 class TimeGrid(ABC):
@@ -76,7 +121,7 @@ class WarpedGrid(TimeGrid):
         u = torch.linspace(0.0, 1.0, int(steps) + 1, dtype=torch.float64)
         t = self.warp(u)
         t[0], t[-1] = 0.0, 1.0
-        return t.to(dtype=dtype, device=device)
+        return check_time_grid(t.to(dtype=dtype, device=device), f"time grid {self.label!r} of {steps} steps")
 
 
 @dataclass(frozen=True)
@@ -89,7 +134,8 @@ class UniformGrid(WarpedGrid):
     def grid(self, steps: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None,
              scheduler: Scheduler | None = None) -> Tensor:
         """``torch.linspace(0, 1, steps + 1)`` in ``dtype``: the grid the path samplers always used, bit for bit."""
-        return torch.linspace(0.0, 1.0, int(steps) + 1, dtype=dtype, device=device)
+        return check_time_grid(torch.linspace(0.0, 1.0, int(steps) + 1, dtype=dtype, device=device),
+                               f"time grid {self.label!r} of {steps} steps")
 
     @property
     def label(self) -> str:
@@ -114,7 +160,7 @@ class SwayGrid(WarpedGrid):
 
     @property
     def label(self) -> str:
-        return f"sway:{self.s:.15g}"
+        return f"sway:{exact_number(self.s)}"  # the shortest string float() reads back: one label per S
 
 
 @dataclass(frozen=True)
@@ -153,7 +199,7 @@ class SNRMatchedGrid(TimeGrid):
         if not bool((t[1:] > t[:-1]).all()):
             raise ValueError(f"time grid {self.label!r} with {steps} steps is not increasing on {scheduler!r}: its SNR "
                              "range does not hold the schedule's knots (give fewer steps or another grid)")
-        return t.to(dtype=dtype, device=device)
+        return check_time_grid(t.to(dtype=dtype, device=device), f"time grid {self.label!r} of {steps} steps")
 
     @property
     def label(self) -> str:

@@ -20,12 +20,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gf.checkpoint import resolve_checkpoint  # re-exported: gf.sampling.resolve_checkpoint
+from gf.checkpoint import resolve_checkpoint  # re-exported: gf.evaluation.sweep.resolve_checkpoint
 from gf.distributed import DistContext, gather_ordered, split_indices
 from gf.evaluation.progress import progress as progress_bar
-from gf.evaluation.spec import SampleSpec
+from gf.sampling.spec import SampleSpec
 from gf.nets.embeddings import ClassEmbedding
-from gf.schedules import guidance_label, parse_guidance
+from gf.guidance.schedules import guidance_label, parse_guidance
 from gf.seeds import eval_seed, generator, root_generator
 
 __all__ = ["resolve_checkpoint", "load_module", "default_device", "class_conditions", "SweepResult", "RootNoise",
@@ -108,7 +108,7 @@ class RootNoise:
 class SweepResult:
     """Samples ``(W, N, *shape)`` for each guidance weight, the conditions ``(N,)`` and the NFE per weight.
 
-    ``guidance[i]`` is the weight as a number, or a schedule's spec string (:mod:`gf.schedules`).
+    ``guidance[i]`` is the weight as a number, or a schedule's spec string (:mod:`gf.guidance.schedules`).
 
     ``nfe[i]`` is the NFE of weight ``i`` per sample: exact for fixed-step solvers; for adaptive ones, whose
     batches can take different numbers of steps, the sample-weighted mean, with every batch's count in

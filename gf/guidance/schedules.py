@@ -7,7 +7,7 @@ weight at each evaluation of the field instead::
 
 with ``t`` in ``gf``'s flow time (``t = 0`` noise, ``t = 1`` data) and ``w(t) = 1`` meaning unguided at
 that time. Wherever ``w(t) = 1`` the sampler evaluates only the conditional field (no null forward); the
-NFE rule of :mod:`gf.solvers` is unchanged (one evaluation of the guided field is one NFE, whatever it costs).
+NFE rule of :mod:`gf.sampling.ode` is unchanged (one evaluation of the guided field is one NFE, whatever it costs).
 
 * :class:`ConstantGuidance` ``w``: the paper's setting (a plain number means the same).
 * :class:`IntervalGuidance` ``w`` on ``[t_lo, t_hi]`` and ``1`` elsewhere: guidance in a limited interval
@@ -37,6 +37,8 @@ import math
 
 import torch
 from torch import Tensor
+
+from gf.labels import exact_number
 
 __all__ = [
     "GuidanceSchedule",
@@ -90,7 +92,7 @@ class ConstantGuidance(GuidanceSchedule):
 
     @property
     def spec(self) -> str:
-        return f"{self.w:g}"
+        return exact_number(self.w)
 
 
 @dataclass(frozen=True)
@@ -114,7 +116,7 @@ class IntervalGuidance(GuidanceSchedule):
 
     @property
     def spec(self) -> str:
-        return f"interval:{self.w:g}:{self.t_lo:g}:{self.t_hi:g}"
+        return f"interval:{exact_number(self.w)}:{exact_number(self.t_lo)}:{exact_number(self.t_hi)}"
 
 
 @dataclass(frozen=True)
@@ -138,8 +140,8 @@ class LinearGuidance(GuidanceSchedule):
 
     @property
     def spec(self) -> str:
-        tail = "" if (self.t_start, self.t_end) == (0.0, 1.0) else f":{self.t_start:g}:{self.t_end:g}"
-        return f"linear:{self.w_start:g}:{self.w_end:g}{tail}"
+        tail = "" if (self.t_start, self.t_end) == (0.0, 1.0) else f":{exact_number(self.t_start)}:{exact_number(self.t_end)}"
+        return f"linear:{exact_number(self.w_start)}:{exact_number(self.w_end)}{tail}"
 
 
 _KINDS = {"interval": (IntervalGuidance, (3,)), "linear": (LinearGuidance, (2, 4)), "constant": (ConstantGuidance, (1,))}
@@ -186,7 +188,9 @@ def parse_guidance(spec: "str | float | int | Tensor | GuidanceSchedule"):
 
 
 def guidance_label(guidance) -> "float | str":
-    """A number for a constant weight, the spec string for a schedule (for tables, file names and keys)."""
+    """A number for a constant weight, the spec string for a schedule (for tables, file names and keys). Exact: every
+    number is written as the shortest string that reads back to the same float, so two different schedules never
+    share a label and :func:`parse_guidance` of a label gives its schedule back."""
     if isinstance(guidance, ConstantGuidance):
         return float(guidance.w)
     if isinstance(guidance, GuidanceSchedule):

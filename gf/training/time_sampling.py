@@ -27,6 +27,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
+from gf.labels import exact_number
 from gf.paths import Scheduler, SchedulerOutput, cosine_alpha_bars, time_at_log_snr
 
 __all__ = ["TimeSampler", "UniformTime", "LogitNormalTime", "SNRKnotsTime", "parse_time_sampler", "LOSS_WEIGHTINGS",
@@ -61,7 +62,7 @@ class LogitNormalTime(TimeSampler):
         if not (math.isfinite(m) and math.isfinite(s) and s > 0):
             raise ValueError(f"logit_normal needs a finite mean and a std > 0, got {m}, {s}")
         self.m, self.s = float(m), float(s)
-        self.spec = f"logit_normal:{self.m:g}:{self.s:g}"
+        self.spec = f"logit_normal:{exact_number(self.m)}:{exact_number(self.s)}"
 
     def sample(self, n, device=None, dtype=torch.float32, generator=None):
         z = torch.randn(n, device=device, dtype=dtype, generator=generator)

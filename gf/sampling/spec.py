@@ -1,0 +1,228 @@
+"""``SampleSpec``: how to sample, passed per call, and the one rule that turns an NFE budget into steps.
+
+A spec is frozen: the sampler (``solver`` and its ``steps``), the guidance weight or schedule (``w = 1`` is
+unguided; the paper's ``(1 - w) u(x) + w u(x | y)``), the evaluation's base ``seed`` (:mod:`gf.seeds`), the
+network's ``precision``, the starting-noise std ``noise_std`` (the paper's nu) -- :data:`COMMON_FIELDS` -- and a
+value for every option of every registered sampler (:mod:`gf.sampling.base`; ``temperature``, ``clip_x1``,
+``time_grid``, the SDE's, the adaptive methods' tolerances, ...), each checked by its declaration. A new sampler
+option is one declaration in its sampler's ``Options``: the spec takes it as a keyword, checks it, and its rows
+record it.
+
+It travels to :meth:`gf.module.GuidedFlowModule.sample` with each call (``module.sample(cond, spec=spec)``);
+nothing is set on a loaded module. A module's default is its ``sampling`` spec
+(:meth:`~gf.module.GuidedFlowModule.default_spec`); an evaluation replaces the fields it sweeps
+(``spec.replace(solver="sde", temperature=0.5)``).
+
+:meth:`SampleSpec.fields` is what a result row records and what its resume key hashes: the common fields and the
+options the solver reads (a temperature means nothing to ``euler``), so two specs that sample alike have the same
+fields.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+from gf.guidance.schedules import guidance_label, parse_guidance
+from gf.precision import check_precision
+from gf.sampling.base import COMMON_FIELDS, all_options, get_sampler, reads, sampler_names
+from gf.sampling.ode import check_steps
+
+__all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "stages_of", "check_solver", "COMMON_FIELDS"]
+
+_DEFAULTS = {"solver": "euler", "steps": 10, "guidance": 1.0, "seed": 0, "precision": "32", "noise_std": 1.0}
+
+
+def check_solver(solver: str) -> str:
+    """``solver`` when it is a registered sampler, else a ``ValueError`` listing them."""
+    get_sampler(solver)
+    return solver
+
+
+def stages_of(solver: str) -> int | None:
+    """Evaluations of the guided field per step of ``solver`` (``None``: adaptive, it chooses its own steps)."""
+    return get_sampler(solver).stages
+
+
+class SampleSpec:
+    """One way of sampling (module docstring): ``SampleSpec(solver="sde", steps=10, guidance=2, temperature=0.5)``.
+
+    ``steps`` is ``None`` for adaptive methods. ``guidance`` is a weight, a schedule spec string such as
+    ``"interval:2.0:0.2:0.8"`` or a :class:`gf.guidance.schedules.GuidanceSchedule`
+    (:func:`gf.guidance.schedules.parse_guidance`). Immutable and hashable; :meth:`replace` makes a changed copy.
+    """
+
+    __slots__ = ("_values",)
+
+    def __init__(self, solver: str = "euler", steps: int | None = 10, guidance: Any = 1.0, seed: int = 0,
+                 precision: str = "32", noise_std: float = 1.0, **options: Any) -> None:
+        declared = all_options()
+        unknown = sorted(set(options) - set(declared))
+        if unknown:
+            raise TypeError(f"SampleSpec has no field(s) {unknown}; its fields: "
+                            f"{', '.join(COMMON_FIELDS + tuple(declared))}")
+        cls = get_sampler(solver)
+        values: dict[str, Any] = {"solver": solver}
+        values["steps"] = None if cls.stages is None else check_steps(steps, f"steps of {solver!r}")
+        values["guidance"] = parse_guidance(guidance)
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+            raise ValueError(f"seed must be an integer, got {seed!r}")
+        values["seed"] = int(seed)
+        values["precision"] = check_precision(precision)
+        try:
+            nu = float(noise_std)
+        except (TypeError, ValueError):
+            nu = float("nan")
+        if not (nu > 0 and nu != float("inf")):
+            raise ValueError(f"noise_std must be a finite number > 0, got {noise_std!r}")
+        values["noise_std"] = nu
+        for name, opt in declared.items():
+            values[name] = opt.validate(name, options.get(name, opt.default))
+        object.__setattr__(self, "_values", values)
+
+    @staticmethod
+    def declared_options() -> dict:
+        """``name -> Option`` of every registered sampler option (:func:`gf.sampling.base.all_options`)."""
+        return all_options()
+
+    # --- immutable record --------------------------------------------------------------------------------------
+    def __getattr__(self, name: str) -> Any:
+        values = object.__getattribute__(self, "_values")
+        if name in values:
+            return values[name]
+        opt = all_options().get(name)  # an option registered after this spec was made: its default
+        if opt is not None:
+            return opt.default
+        raise AttributeError(f"SampleSpec has no field {name!r}")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"SampleSpec is frozen: use spec.replace({name}=...)")
+
+    def __reduce__(self):
+        return (_rebuild, (dict(self._values),))
+
+    def _key(self) -> tuple:
+        return tuple(sorted((k, repr(v)) for k, v in self._values.items()))
+
+    def __eq__(self, other: Any) -> bool:
+        return isinstance(other, SampleSpec) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        return "SampleSpec(" + ", ".join(f"{k}={v!r}" for k, v in self.fields().items()) + ")"
+
+    def asdict(self) -> dict[str, Any]:
+        """Every field (the common ones and every option's value)."""
+        return dict(self._values)
+
+    def replace(self, **changes: Any) -> "SampleSpec":
+        """A copy with ``changes`` (validated again)."""
+        known = set(COMMON_FIELDS) | set(all_options())
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise TypeError(f"SampleSpec has no field(s) {unknown}")
+        return SampleSpec(**{**self._values, **changes})
+
+    # --- what the sampler is ------------------------------------------------------------------------------------
+    @property
+    def sampler_class(self):
+        """The registered class of :attr:`solver` (:mod:`gf.sampling.base`)."""
+        return get_sampler(self.solver)
+
+    def sampler(self):
+        """An instance of the sampler with this spec's values of its options."""
+        cls = self.sampler_class
+        return cls(cls.Options(**{n: getattr(self, n) for n in reads(self.solver)}))
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the sampler injects noise along the way (beyond the starting noise)."""
+        cls = self.sampler_class
+        return bool(cls.stochastic(cls.Options(**{n: getattr(self, n) for n in reads(self.solver)})))
+
+    @property
+    def is_path_sampler(self) -> bool:
+        """Whether the solver steps with the predicted data and noise on the path (:mod:`gf.sampling.path`)."""
+        return self.sampler_class.kind == "path"
+
+    @property
+    def label(self) -> float | str:
+        """The guidance as a number or a schedule's spec string."""
+        return guidance_label(self.guidance)
+
+    def fields(self) -> dict[str, Any]:
+        """The row fields of this spec: the common ones and the options the solver reads, less those left out of
+        rows at their default (``time_grid`` ``uniform``: rows made before the field existed still match)."""
+        out = {"solver": self.solver, "steps": self.steps, "guidance": self.label, "seed": self.seed,
+               "precision": self.precision, "noise_std": self.noise_std}
+        declared = all_options()
+        for name in reads(self.solver):
+            value = getattr(self, name)
+            if declared[name].omit_default and value == declared[name].default:
+                continue
+            out[name] = value
+        return out
+
+    def describe(self) -> str:
+        """A short label for progress bars: ``sde 10 steps w=2 T=0.5``."""
+        parts = [self.solver] + ([f"{self.steps} steps"] if self.steps is not None else [])
+        parts.append(f"w={self.label}")
+        fields, declared = self.fields(), all_options()
+        for name in reads(self.solver):
+            short, value = declared[name].short, fields.get(name)
+            if short is not None and value is not None:
+                parts.append(f"{short}={value:g}" if isinstance(value, float) else f"{short}={value}")
+        return " ".join(parts)
+
+
+def _rebuild(values: dict[str, Any]) -> SampleSpec:
+    return SampleSpec(**values)
+
+
+def noise_fields(specs, batch_size: int | None, device) -> dict[str, Any]:
+    """The cell fields a stochastic sampler's results also depend on: its injected noise is drawn per batch (so the
+    batch size matters) on the model's device (CPU and CUDA generators differ); ``{}`` when every spec is
+    deterministic (their starting noise is the batch- and device-independent root stream)."""
+    import torch
+
+    if not any(getattr(s, "stochastic", False) for s in specs):
+        return {}
+    return {"batch_size": batch_size, "noise_device": torch.device(device).type}
+
+
+@dataclass(frozen=True)
+class StepBudget:
+    """An NFE budget turned into steps: ``steps`` of ``solver`` use ``nfe`` evaluations; ``note`` says how the
+    budget was rounded (``""`` when it was exact)."""
+
+    solver: str
+    budget: int
+    steps: int
+    nfe: int
+    note: str = ""
+
+
+def steps_for_nfe(nfe: int, solver: str) -> StepBudget:
+    """The one rule from an NFE budget to steps: ``floor(nfe / stages)`` steps (at least 1), where ``stages`` is
+    the solver's evaluations per step (euler 1, midpoint/heun 2, rk4 4, the path samplers 1).
+
+    A budget that is not a multiple of the stages is rounded down (never above the budget), and ``note`` says so;
+    a budget below one step is rounded up to one step, also with a note. Adaptive methods choose their own steps:
+    asking them for an NFE budget is a ``ValueError``.
+    """
+    nfe = check_steps(nfe, "an NFE budget")
+    stages = stages_of(solver)
+    if stages is None:
+        fixed = [n for n in sampler_names() if get_sampler(n).stages is not None]
+        raise ValueError(f"{solver!r} is adaptive and chooses its own steps; an NFE budget needs a fixed-step "
+                         f"sampler ({', '.join(fixed)})")
+    steps = max(1, nfe // stages)
+    used = steps * stages
+    note = ""
+    if used != nfe:
+        note = (f"NFE {nfe} is not a multiple of {solver}'s {stages} evaluations per step: {steps} step"
+                f"{'s' if steps != 1 else ''} = NFE {used}")
+    return StepBudget(solver=solver, budget=nfe, steps=steps, nfe=used, note=note)
