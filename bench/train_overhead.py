@@ -274,8 +274,7 @@ def time_events(cli, dm, device) -> list[dict]:
     for cb in trainer.callbacks:
         kind = type(cb).__name__
         if kind == "SampleGridCallback":
-            cb._grid = (None, None)
-            timed("sample grid (SampleGridCallback)", cb.every_n_steps, lambda: cb._log(trainer, model, "bench"))
+            timed("sample grid (SampleGridCallback)", cb.every_n_steps, lambda: cb.run(trainer, model, "bench"))
         elif kind == "RolloutEvalCallback":
             every = cb.every_n_steps
             cb.every_n_steps, cb.history = 1, []

@@ -43,8 +43,7 @@ trainer:
         every_n_steps: 50000
         num_samples: 1000
         guidance: [1.0, 1.5]
-        solver: midpoint
-        steps: 10  # NFE 20
+        sampling: {}  # the model's sampling (model.init_args.sampling: midpoint, 10 steps, NFE 20)
         ref_num: 10000  # the reference statistics are computed once, cached in default_root_dir/fid_refs
         weights: ema
 model:

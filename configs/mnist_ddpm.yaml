@@ -43,8 +43,9 @@ trainer:
         guidance: [1.0, 2.0, 3.0]
         every_n_steps: 1000
         per_class: 8  # samples per class and weight in the grid
-        steps: 20
-        solver: ddim  # the VP probability-flow ODE is stiff near t = 0 on a uniform grid; DDIM steps it exactly
+        # the model's sampling (model.init_args.sampling: DDIM 20 steps; the VP probability-flow ODE is stiff near
+        # t = 0 on a uniform grid, DDIM steps it exactly)
+        sampling: {}
         num_classes: ${.....model.init_args.net.init_args.num_classes}
 model:
   class_path: gf.diffusion.DiffusionModule

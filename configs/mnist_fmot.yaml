@@ -43,8 +43,7 @@ trainer:
         guidance: [1.0, 2.0, 3.0]
         every_n_steps: 1000
         per_class: 8  # samples per class and weight in the grid
-        steps: 10  # midpoint: NFE 20, as DDIM 20 steps in mnist_ddpm.yaml
-        solver: midpoint
+        sampling: {steps: 10}  # model.init_args.sampling (midpoint) with 10 steps: NFE 20, as mnist_ddpm.yaml
         num_classes: ${.....model.init_args.net.init_args.num_classes}
 model:
   class_path: gf.module.GuidedFlowModule

@@ -36,6 +36,7 @@ import inspect
 import os
 import warnings
 from contextvars import ContextVar
+from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import torch
@@ -793,10 +794,23 @@ class GuidedFlowModule(LightningModule):
         guidance = spec.guidance
         problem = SamplingProblem(
             x0=x0, velocity=lambda t, x: self.velocity(t, x, cond, guidance), steps=spec.steps,
-            grid=lambda name: self.time_grid(spec, x0, t_grid),
-            denoiser=lambda options: self.denoiser(cond, spec), scheduler=self.scheduler, known=known,
+            grid=lambda name: self.time_grid(spec if name == spec.time_grid else spec.replace(time_grid=name), x0,
+                                             t_grid),
+            denoiser=lambda options: self.denoiser(cond, _DenoiserOptions(
+                spec.guidance, getattr(options, "clip_x1", None), getattr(options, "ddim_eps", "from_x1"))),
+            scheduler=self.scheduler, known=known,
             generator=generator, return_trajectory=return_trajectory)
         return spec.sampler().sample(problem)
+
+
+@dataclass(frozen=True)
+class _DenoiserOptions:
+    """What :meth:`GuidedFlowModule.denoiser` reads: the guidance and the options of the sampler that asks (a
+    sampler without ``clip_x1`` is never clipped)."""
+
+    guidance: Any
+    clip_x1: float | None
+    ddim_eps: str
 
 
 def _guidance_field(guidance: Any) -> Any:

@@ -1,11 +1,11 @@
 """Numerical precision: bf16 where the machine runs it natively (``auto``), and the network's forwards in fp32 or
 under bf16 autocast while sampling.
 
-**auto.** ``trainer.precision: auto`` (``gf fit``, :class:`gf.trainer.GFTrainer`) and ``sample_precision: auto``
+**auto.** ``trainer.precision: auto`` (``gf fit``, :class:`gf.trainer.GFTrainer`) and ``sampling: {precision: auto}``
 resolve to bf16 (``bf16-mixed`` / ``"bf16"``) where the device has bf16 arithmetic -- a CUDA GPU with bf16
 (``torch.cuda.is_bf16_supported()``), or a CPU with ``avx512_bf16`` or ``amx_bf16`` (x86) or ``bf16`` (Arm) in
 ``/proc/cpuinfo`` -- and to fp32 (``32-true`` / ``"32"``) elsewhere: on a CPU without them bf16 is emulated and
-ran 10-20x slower than fp32 here. A module's ``sample_precision`` left unset follows the trainer's during ``gf
+ran 10-20x slower than fp32 here. A module's ``sampling.precision`` left unset follows the trainer's during ``gf
 fit`` (fp32 outside a fit), and the checkpoint records what was chosen (``checkpoint["gf_precision"]``).
 
 Training precision is Lightning's ``trainer.precision`` (``32-true``, ``bf16-mixed``); the rest of this module is
@@ -55,7 +55,7 @@ def native_bf16(device: torch.device | str) -> bool:
 
 
 def resolve_sample_precision(precision: str | None, device: torch.device | str) -> str:
-    """``"bf16"`` or ``"32"`` for a ``sample_precision``: ``auto`` by the device (:func:`native_bf16`), ``None``
+    """``"bf16"`` or ``"32"`` for a module's ``sampling.precision``: ``auto`` by the device (:func:`native_bf16`), ``None``
     (unset, outside a fit) fp32, the others as given."""
     if precision is None:
         return "32"

@@ -36,7 +36,10 @@ PLACEHOLDER = re.compile(r"\b(CONFIG|CKPT|CKPT_OR_DIR|RUN|NAME|DIR|FILE|PATH|TAS
 
 def _fenced_commands(text: str) -> list[str]:
     out = []
-    for block in re.findall(r"```(?:bash|sh)?\n(.*?)```", text, flags=re.S):
+    # fences paired in order (a closing ``` is never taken for the opening of the next block); bash/sh/plain blocks
+    for lang, block in re.findall(r"^[ \t]*```(\w*)[^\n]*\n(.*?)^[ \t]*```", text, flags=re.S | re.M):
+        if lang not in ("", "bash", "sh"):
+            continue
         joined = re.sub(r"\\\n\s*", " ", block)
         for line in joined.splitlines():
             line = line.strip()
@@ -114,7 +117,7 @@ def _parse_gf(argv: list[str], pattern: bool) -> None:
                 _parse_gf([argv[0], sub, "--task", name, *rest], pattern)
             try:
                 task = get_task(names[0])
-            except KeyError:
+            except (KeyError, ImportError):  # ImportError: a doc's example package (mypkg.tasks:MyTask)
                 if pattern or names[0] not in ("toy2d", "image", "rl", "tts"):
                     return  # a placeholder (NAME) or a task a doc's example package defines
                 raise

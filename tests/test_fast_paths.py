@@ -131,6 +131,6 @@ def test_sweep_and_grid_callback_take_a_precision():
     assert res.meta["precision"] == "bf16" and ref.meta["precision"] == "32"
     assert not torch.equal(res.samples, ref.samples)
     torch.testing.assert_close(res.samples, ref.samples, rtol=0.05, atol=0.05)
-    assert SampleGridCallback(precision="bf16").precision == "bf16"
-    with pytest.raises(ValueError, match="SampleGridCallback precision must be one of 32, bf16"):
-        SampleGridCallback(precision="half")
+    assert SampleGridCallback(sampling={"precision": "bf16"}).sample_spec(m, seed=0).precision == "bf16"
+    with pytest.raises(ValueError, match="SampleGridCallback sampling.precision: .*must be one of 32, bf16"):
+        SampleGridCallback(sampling={"precision": "half"})

@@ -142,7 +142,7 @@ trainer:
       init_args:
         guidance: [1.0, 2.0]
         every_n_steps: 0
-        steps: 2
+        sampling: {{steps: 2}}
     - class_path: tasks.image.callbacks.FIDCallback
       init_args:
         every_n_steps: 0
@@ -150,7 +150,7 @@ trainer:
         classifier: {clf}
         num_samples: 20
         ref_num: 100
-        steps: 2
+        sampling: {{steps: 2}}
 model:
   class_path: {model}
   init_args:
@@ -343,11 +343,16 @@ def test_sweep_plot_separates_ddim_conventions(tmp_path):
             dict(row(2.0, "from_x1", 30.0), step=2000)]
     assert {series_label(series(r)) for r in rows} == {
         "DDPM (ddim, clip 1.0, raw) step 6000", "DDPM (ddim, clip 1.0, from_x1) step 6000",
-        "DDPM (ddpm, clip 1.0) step 6000", "DDPM (ddim, clip none, raw) step 6000",
+        "DDPM (ddpm, clip 1.0) step 6000", "DDPM (ddim, raw) step 6000",  # no clipping: not named
         "DDPM (ddim, clip 1.0, from_x1) step 2000"}
     # a time grid is its own series too (two grids never share a curve)
     grid = dict(row(1.0, "raw", 10.0), time_grid="snr-cosine:200")
     assert series(grid) != series(row(1.0, "raw", 10.0)) and "grid snr-cosine:200" in series_label(series(grid))
+    # precision is part of a series; a label names it where the series plotted together differ in it
+    fp32 = dict(row(1.0, "raw", 10.0), precision="32")
+    assert series(fp32) != series(row(1.0, "raw", 10.0)) and "precision" not in series_label(series(fp32))
+    keys = [series(fp32), series(row(1.0, "raw", 10.0))]
+    assert series_label(keys[0], keys) == "DDPM (ddim, clip 1.0, raw, precision 32) step 6000"
     # each convention, clipping and step is its own cell: none is dropped as another one's extra seed
     assert len(lowest_seed(rows)) == len(rows)
     assert all(p.stat().st_size > 0 for p in plot_sweep(rows, tmp_path / "sweep", "fid"))

@@ -56,7 +56,8 @@ def _config(tmp_path, root_dir, data: dict, fid_every: int = 0) -> str:
                                    if not c["class_path"].endswith(("LearningRateMonitor", "FIDCallback"))]
     if fid_every:
         cfg["trainer"]["callbacks"].append({"class_path": "tasks.image.callbacks.FIDCallback", "init_args": {
-            "every_n_steps": fid_every, "num_samples": 8, "guidance": [1.0, 2.0], "steps": 1, "solver": "euler",
+            "every_n_steps": fid_every, "num_samples": 8, "guidance": [1.0, 2.0],
+            "sampling": {"solver": "euler", "steps": 1},
             "ref_num": 12, "batch_size": 4}})
     cfg["model"]["init_args"]["net"]["init_args"].update(SMALL_NET)
     cfg["data"] = data
@@ -126,7 +127,8 @@ def test_fid_callback_logs_val_fid(tmp_path):
             self._extractor = StandIn()
             self._ref = reference_stats(self._extractor, trainer.datamodule, "train", 50, None, progress=False)
 
-    cb = StandInFID(every_n_steps=2, num_samples=10, guidance=[1.0, 2.0], steps=1, solver="euler", weights="raw")
+    cb = StandInFID(every_n_steps=2, num_samples=10, guidance=[1.0, 2.0], sampling={"solver": "euler", "steps": 1},
+                     weights="raw")
     module = GuidedFlowModule(tiny(in_channels=1, image_size=8), data_shape=[1, 8, 8])
     trainer = Trainer(max_steps=4, accelerator="cpu", logger=False, enable_checkpointing=False,
                       enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,

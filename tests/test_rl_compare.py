@@ -51,9 +51,10 @@ def tool(capsys):
 
 
 def _row(solver, k, w, temp, ret, seed=VAL_SEED, replan=4, **extra):
+    """A row as gf evaluate writes it: ``temperature`` only for a sampler that reads it (``temp`` not None)."""
     return {"solver": solver, "steps": k, "guidance": w, "seed": seed, "precision": "32", "noise_std": 1.0,
-            "temperature": temp, "replan_every": replan, "normalized_return_mean": ret, "normalized_return_se": 0.01,
-            **extra}
+            **({} if temp is None else {"temperature": temp}), "replan_every": replan,
+            "normalized_return_mean": ret, "normalized_return_se": 0.01, **extra}
 
 
 def _test_row(solver, k, w, temp, ret, ms_per_k, **extra):

@@ -43,7 +43,8 @@ def tiny_config(method: str, data: str, run: str, tmp_path) -> str:
     cfg["trainer"].update(max_steps=6, val_check_interval=3, limit_val_batches=1, default_root_dir=run,
                           enable_progress_bar=False, log_every_n_steps=1)
     cfg["trainer"]["callbacks"][1]["init_args"]["every_n_train_steps"] = 3
-    cfg["trainer"]["callbacks"][2]["init_args"].update(every_n_steps=3, episodes=1, max_episode_steps=3, steps=2)
+    cfg["trainer"]["callbacks"][2]["init_args"].update(every_n_steps=3, episodes=1, max_episode_steps=3,
+                                                          sampling={"steps": 2})
     cfg["model"]["init_args"]["net"]["init_args"].update(dim=8, dim_mults=[1, 2])
     cfg["model"]["init_args"]["idm_hidden"] = 16
     cfg["data"]["init_args"].update(path=data, horizon=8, batch_size=16)

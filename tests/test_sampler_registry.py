@@ -125,3 +125,33 @@ def test_every_option_has_help_a_type_and_a_valid_default():
     for name, opt in all_options().items():
         assert opt.help and opt.type in (float, int, str), name
         assert opt.validate(name, opt.default) == opt.default, name
+
+
+def test_an_adaptive_solver_returns_the_states_at_a_given_grid():
+    module = _module()
+    sol = module.sample(torch.tensor([0, 1]), solver="dopri5", t_grid=[0.0, 0.5, 1.0], return_trajectory=True,
+                        return_solution=True)
+    assert sol.t.tolist() == [0.0, 0.5, 1.0] and sol.trajectory.shape == (3, 2, 2)
+
+
+def test_a_path_sampler_gets_only_the_clipping_its_options_hold():
+    """The denoiser a sampler steps with is built from that sampler's options: a registered path sampler without
+    ``clip_x1`` is not clipped by a spec's clip_x1 (which its rows do not record)."""
+    from gf.sampling.base import NoOptions
+    from gf.sampling.path import DDIM
+
+    class Unclipped(DDIM):
+        name, Options = "toy_unclipped_ddim", NoOptions
+
+    register_sampler(Unclipped)
+    try:
+        module = _module()
+        y, x0 = torch.tensor([0, 1]), torch.randn(2, 2, generator=torch.Generator().manual_seed(0)) * 5
+        spec = SampleSpec(solver="toy_unclipped_ddim", steps=3, clip_x1=0.01)
+        plain = module.sample(y, x0=x0, spec=spec.replace(clip_x1=None))
+        torch.testing.assert_close(module.sample(y, x0=x0, spec=spec), plain)
+        assert "clip_x1" not in spec.fields()
+        clipped = module.sample(y, x0=x0, spec=spec.replace(solver="ddim"))
+        assert clipped.abs().max() <= 0.01 + 1e-6
+    finally:
+        unregister_sampler("toy_unclipped_ddim")

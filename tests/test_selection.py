@@ -165,6 +165,17 @@ def test_two_rows_of_one_cell_in_a_run_are_an_error_naming_what_differs():
     assert select(runs, M, where={"vocoder": "griffinlim"})[0].validation_mean == 0.3
 
 
+@pytest.mark.parametrize("old, new, kept", [
+    ({}, {"code_sha": "b"}, 0.4),                      # a row from before code_sha, measured again: the new one
+    ({"code_sha": "a"}, {"code_sha": "b"}, 0.4),       # from other code: the later one
+    ({"code_sha": "b"}, {}, 0.3),                      # the one that records its code
+])
+def test_a_cell_measured_again_by_other_code_gives_one_row(old, new, kept):
+    """A resumed run recomputes rows of other code under a new key and the table keeps the earlier row too."""
+    runs = {0: [row(w=2.0, value=0.3, **old), row(w=2.0, value=0.4, **new)]}
+    assert select(runs, M)[0].validation_mean == kept
+
+
 # --- splits, missing cells, other K -------------------------------------------------------------------------------
 
 def test_where_tells_validation_from_test_rows_in_one_table():

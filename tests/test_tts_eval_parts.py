@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -330,3 +331,31 @@ def test_a_vocoder_file_is_keyed_by_its_content(tmp_path, frontend):
     a.write_bytes(b"Weights")
     os.utime(a, ns=(1, 1))  # a changed file is read again even with an old time stamp (its size or time changed)
     assert vocoder_identity(str(a), object()) == f"sha256:{hashlib.sha256(b'Weights').hexdigest()}"
+
+
+# ----------------------------------------------------------------------------------------------- wav folders
+
+def test_setting_tags_name_every_option_the_solver_reads_exactly_and_safely():
+    """The folder of a setting's wavs (tasks/tts/evaluate.py): from the registry's options of its solver, with exact
+    numbers, so settings that differ anywhere (beyond 6 significant digits too) never share a folder."""
+    from gf.sampling import SampleSpec
+    from tasks.tts.evaluate import _setting_tag
+
+    def tag(**kw):
+        return _setting_tag(SampleSpec(**kw), several=True)
+
+    assert tag(solver="sde", steps=8, guidance=2.2, temperature=0.5) == "sde8_T0.5_wt-sigma_w2.2"
+    assert tag(solver="euler", steps=16, guidance=2.0) == "euler16_w2"
+    assert tag(solver="euler", steps=16, guidance=2.0, time_grid="sway:-1") == "euler16_grid-sway_-1_w2"
+    assert _setting_tag(SampleSpec(guidance="interval:2:0.2:0.8"), several=False) == "winterval_2_0.2_0.8"
+    settings = [dict(solver="ancestral", steps=16, guidance=2.0, temperature=t) for t in (0.1234567, 0.1234568)]
+    settings += [dict(solver="ddim", steps=8, guidance=2.0, clip_x1=c, ddim_eps=e)
+                 for c in (None, 1.0) for e in ("raw", "from_x1")]
+    settings += [dict(solver="sde", steps=8, guidance=2.0, sde_norm=2.0), dict(solver="sde", steps=8, guidance=2.0,
+                                                                              sde_last_step="tweedie"),
+                 dict(solver="euler", steps=16, guidance=2.0, noise_std=0.5),
+                 dict(solver="euler", steps=16, guidance=2.0, precision="bf16"),
+                 dict(solver="euler", steps=16, guidance=2.0 + 1e-9)]
+    tags = [tag(**kw) for kw in settings] + ["euler16_w2"]
+    assert len(set(tags)) == len(tags), tags
+    assert all(re.fullmatch(r"[A-Za-z0-9._+-]+", t) for t in tags)

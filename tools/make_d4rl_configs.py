@@ -53,7 +53,7 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
       solver: euler
       steps: 10
       guidance: 1.5"""
-        roll_solver, roll_steps, roll_w = "euler", 10, 1.5
+        roll_sampling = "{}  # the model's sampling (model.init_args.sampling)"
     else:
         prediction = "v  # v-prediction (Salimans & Ho 2022)" if method == "diffusion_v" else "epsilon"
         model_head = f"""  class_path: tasks.rl.module.DiffusionPlanner
@@ -73,7 +73,8 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
       # multiplies the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized
       # (|x| <= 12 in hopper-medium); 5 keeps all but the rarest values (results/README.md, "Offline RL").
       clip_x1: 5.0"""
-        roll_solver, roll_steps, roll_w = "ddpm", (20 if cpu else 200), 2.0
+        roll_sampling = ("{steps: 20}  # model.init_args.sampling with 20 steps: short rollouts" if cpu else
+                         "{}  # the model's sampling (model.init_args.sampling)")
     what = {"flow": "guided flow (FM-OT)", "diffusion": "Decision Diffuser baseline (DDPM, cosine, 200 steps)",
             "diffusion_v": "Decision Diffuser baseline with v-prediction (DDPM-v, cosine, 200 steps)"}[method]
     header = f"""# {env_id} {file_kind}, {what}; {'2 CPU cores' if cpu else 'full scale (GPU)'}.
@@ -115,9 +116,7 @@ trainer:
         episodes: {roll_eps}
         max_episode_steps: {roll_len}
         rtg: {rtg}
-        guidance: {roll_w}
-        solver: {roll_solver}
-        steps: {roll_steps}
+        sampling: {roll_sampling}
         weights: ema  # the averaged weights, which the checkpoint holds
 model:
 {model_head}

@@ -2,8 +2,9 @@
 
 Reads ``{rows}.json``, takes each row's training step from its ``step`` (the checkpoint's ``global_step``, which
 ``gf evaluate`` records) or else from a checkpoint name such as ``.../epoch=7-step=500.ckpt``, and plots ``metric``
-vs step, one line per method x solver (x DDIM convention) x guidance.
-Writes the PNG and prints the table it plotted (method, step, guidance, metric).
+vs step, one line per series (:func:`gf.evaluation.table.series_key`: method, solver and every option it reads,
+precision, noise std) x NFE x guidance. Writes the PNG and prints the table it plotted (series, NFE, w, step,
+metric).
 
     python tools/plot_curves.py --rows results/image/mnist_curves.json --metric fd --out results/image/mnist_curves.png
 """
@@ -18,7 +19,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from gf.evaluation.table import ddim_convention  # noqa: E402  (torch-free)
+from gf.evaluation.table import series_key, series_label  # noqa: E402  (torch-free)
+
+#: what a line of a learning curve is not told apart by: the step is its x axis; NFE and w are named on their own
+_NOT_SERIES = ("step", "steps", "seed", "guidance")
 
 
 def step_of(row: dict) -> int:
@@ -33,16 +37,23 @@ def step_of(row: dict) -> int:
 
 
 def curves(rows: list[dict], metric: str) -> dict[tuple, list[tuple[int, float]]]:
+    """``{(series, nfe, guidance): [(step, value), ...]}``, each line sorted by step; a series is
+    :func:`gf.evaluation.table.series_key` without the step (every option the solver reads: a DDIM row's
+    convention, a clipping, a time grid each make a line of its own)."""
     out: dict[tuple, list[tuple[int, float]]] = {}
     for r in rows:
         if metric not in r:
             raise KeyError(f"row for {r.get('checkpoint')} has no {metric!r}; columns: {sorted(r)}")
-        # a DDIM row's convention (ddim_eps: raw or from_x1) changes its samples: its own line
-        eps = ddim_convention(r)
-        solver = f"{r['solver']}, {eps}" if eps else r["solver"]
-        key = (r["method"], solver, r["nfe"], r["guidance"])
+        key = (series_key(r, exclude=_NOT_SERIES), r["nfe"], r["guidance"])
         out.setdefault(key, []).append((step_of(r), float(r[metric])))
-    return {k: sorted(v) for k, v in sorted(out.items(), key=lambda kv: tuple(map(str, kv[0])))}
+    return {k: sorted(v) for k, v in sorted(out.items(), key=lambda kv: str(kv[0]))}
+
+
+def line_label(key: tuple, among=None) -> str:
+    """``FM-OT (midpoint) NFE 20 w=1.0``: a :func:`curves` key (``among``: the keys plotted together, whose
+    differing fields the series' label names)."""
+    series, nfe, w = key
+    return f"{series_label(series, [k[0] for k in among or ()])} NFE {nfe:g} w={w}"
 
 
 def main(argv=None) -> Path:
@@ -64,11 +75,14 @@ def main(argv=None) -> Path:
     fig, axes = plt.subplots(1, len(args.metric), figsize=(4.6 * len(args.metric), 3.6), squeeze=False)
     for j, metric in enumerate(args.metric):
         ax = axes[0][j]
-        for (method, solver, nfe, w), pts in curves(rows, metric).items():
-            ax.plot(*zip(*pts), marker="o", label=f"{method} ({solver}, NFE {nfe:g}) w={w}",
+        lines = curves(rows, metric)
+        for key, pts in lines.items():
+            series, nfe, w = key
+            ax.plot(*zip(*pts), marker="o", label=line_label(key, lines),
                     linestyle="-" if str(w) in ("1", "1.0") else "--")
             for step, value in pts:
-                print(f"{metric}\t{method}\t{solver}\tnfe={nfe:g}\tw={w}\tstep={step}\t{value:.4g}")
+                print(f"{metric}\t{series_label(series, [k[0] for k in lines])}\tnfe={nfe:g}\tw={w}\tstep={step}"
+                      f"\t{value:.4g}")
         ax.set_xlabel("training step")
         ax.set_ylabel({"fd": "domain FD (lower is better)", "fid": "FID", "agreement": "class agreement"}.get(metric, metric))
         if j == 0 and args.log:

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""``fig:locomotion_diffusion_step_comparison``: normalized return vs sampling steps K, one line per method.
+"""``fig:locomotion_diffusion_step_comparison``: normalized return vs sampling steps K, one line per run and series
+(:func:`gf.evaluation.table.series_key`: the solver and every option it reads, w, precision, noise std).
 
     python tools/plot_rl_steps.py results/rl/hopper_medium_steps_flow.json results/rl/hopper_medium_steps_diffusion.json \
         --out results/rl/hopper_medium_steps.png
@@ -18,14 +19,22 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from gf.plotting import _mpl  # noqa: E402
-from gf.evaluation.table import ddim_convention  # noqa: E402
+from gf.evaluation.table import series_key, series_label  # noqa: E402
 
 
-def line_name(row: dict) -> str:
-    """``"{run} {solver}"``, and a ``ddim`` row's ``ddim_eps`` (its two conventions sample differently)."""
+def line_key(row: dict) -> tuple:
+    """The line of a row: :func:`gf.evaluation.table.series_key` over everything but K (the x axis) and the episode
+    seed, with the run (its directory name, else the row's method) as the method: a ``ddim`` row's ``ddim_eps``, an
+    ancestral row's temperature, a time grid, a guidance weight each make a line of their own."""
     run = Path(row["checkpoint"]).parent.parent.name if "checkpoints" in row["checkpoint"] else row["method"]
-    eps = ddim_convention(row)
-    return f"{run} {row['solver']}" + (f" {eps}" if eps else "")
+    return series_key({**row, "method": run}, exclude=("steps", "seed"))
+
+
+def line_name(row_or_key, among=None) -> str:
+    """``"dd (ddim, raw)"``: a row's (or :func:`line_key`'s) line as text; ``among``: the lines plotted together,
+    whose differing w, precision or noise std the name then says."""
+    key = line_key(row_or_key) if isinstance(row_or_key, dict) else row_or_key
+    return series_label(key, among)
 
 
 def main(argv=None) -> None:
@@ -41,9 +50,10 @@ def main(argv=None) -> None:
         rows += json.loads(Path(f).read_text())
     if not rows:
         sys.exit("plot_rl_steps: none of the given result files exists")
-    lines: dict[str, list] = {}
-    for r in rows:  # one line per run (its directory name), solver and DDIM convention
-        lines.setdefault(line_name(r), []).append(r)
+    by_key: dict[tuple, list] = {}
+    for r in rows:  # one line per run (its directory name) and series (the solver and its options, w, ...)
+        by_key.setdefault(line_key(r), []).append(r)
+    lines = {line_name(k, by_key): rs for k, rs in by_key.items()}
     plt = _mpl()
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for name, rs in lines.items():

@@ -61,9 +61,16 @@ LABELS = {"flow": "flow (FM-OT)", "ddpm_v": "DDPM-v", "ddpm_eps": "DDPM-eps",
           "flow_ddpm_t": "flow, DDPM-v's training side", "v_ot": "v-prediction on FM-OT"}
 GUIDANCE = [1.0, 1.5, 2.0, 2.5, 3.0]
 TEMPERATURES = [0.25, 0.5, 1.0]
-STOCHASTIC = ("ancestral", "ddpm", "sde")
 VAL_SEED, TEST_SEED = 1, 0
 METRIC = "normalized_return_mean"  # a row's mean over its episodes
+
+
+def reads_temperature(solver: str) -> bool:
+    """Whether ``solver`` reads ``temperature`` (the sampler registry says): the samplers swept over
+    :data:`TEMPERATURES`."""
+    from gf.sampling import reads
+
+    return "temperature" in reads(solver)
 
 
 def run_dir(method: str, seed: int, runs: Path) -> Path:
@@ -85,7 +92,7 @@ def gf_evaluate(ckpt: Path, out: Path, *, seed: int, episodes: int, replan: int,
            "--episodes", str(episodes), "--replan-every", str(replan), "--rtg", "0.8", "--noise-std", "1.0",
            "--guidance", ",".join(map(str, guidance)), "--solver", ",".join(solvers), "--steps",
            ",".join(map(str, steps)), "--out", str(out), "--resume", "--no-progress"]
-    if temperatures and any(s in STOCHASTIC for s in solvers):
+    if temperatures and any(reads_temperature(s) for s in solvers):
         cmd += ["--temperature", ",".join(map(str, temperatures))]
     if time_grid is not None:
         cmd += ["--time-grid", time_grid]
@@ -131,7 +138,7 @@ def validate(args) -> None:
         for solver in METHODS[method][1]:
             gf_evaluate(ckpt, table_path(args.out, kind, method, seed, args.step), seed=VAL_SEED,
                         episodes=args.val_episodes, replan=args.replan_every, guidance=GUIDANCE, solvers=[solver],
-                        temperatures=TEMPERATURES if solver in STOCHASTIC else None, steps=args.k,
+                        temperatures=TEMPERATURES if reads_temperature(solver) else None, steps=args.k,
                         time_grid=None if args.time_grid == "uniform" else args.time_grid, dry=args.dry_run)
 
 
@@ -157,7 +164,7 @@ def valtable(args) -> str:
         seeds = ",".join(map(str, per_seed))
         swept = cells(per_seed, where={"steps": k, "replan_every": args.replan_every, "seed": VAL_SEED})
         for solver in METHODS[method][1]:
-            for temp in (TEMPERATURES if solver in STOCHASTIC else [None]):
+            for temp in (TEMPERATURES if reads_temperature(solver) else [None]):
                 shown = {}
                 for w in GUIDANCE:
                     found = [c for c in swept if c.setting["solver"] == solver and c.setting["guidance"] == w

@@ -4,8 +4,9 @@
         --seeds 0 1 2 --out results/rl/hopper_medium_guidance_seeds
 
 Each PREFIX names one table per training seed: ``PREFIX.json`` for seed 0 and ``PREFIX_s{S}.json`` for the others
-(what ``tools/rl_results.sh`` writes). Rows are matched on their setting (target return, w, solver, steps, noise
-std, temperature). Per setting it reports the mean over seeds of each seed's mean normalized return, the standard
+(what ``tools/rl_results.sh`` writes). Rows are matched on their target return and setting (every spec field but
+the seed, from the sampler registry: :func:`gf.evaluation.selection.setting_of`; an option a row's solver does not
+read, such as an euler row's temperature, is absent from the row and from its setting). Per setting it reports the mean over seeds of each seed's mean normalized return, the standard
 deviation across seeds (training-seed spread), the standard error of that mean (std / sqrt(seeds)), the pooled
 episode count, every seed's own mean, and the dataset's average normalized return. A setting missing from one
 seed's table is an error that names the file, so a partial table is never averaged silently.
@@ -15,13 +16,23 @@ Writes ``OUT.csv`` and ``OUT.json`` and prints the table.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
 from pathlib import Path
 
-KEY = ("rtg", "guidance", "solver", "steps", "noise_std", "temperature")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gf.evaluation.selection import mean_se, setting_label, setting_of  # noqa: E402
+from gf.evaluation.table import write_table  # noqa: E402
+
+#: the row fields this tool reads besides the setting
+NEEDS = ("rtg", "solver", "guidance", "noise_std", "normalized_return_mean", "episodes")
+
+
+def setting_key(row: dict) -> tuple:
+    """``(("rtg", ...), *setting)``: what tells a row's cell apart across the seeds' tables."""
+    return (("rtg", row["rtg"]),) + setting_of(row)
 
 
 def seed_file(prefix: str, seed: int) -> Path:
@@ -36,10 +47,10 @@ def load_rows(path: Path) -> dict[tuple, dict]:
         raise ValueError(f"{path}: expected a JSON list of rows as gf evaluate --task rl writes")
     out = {}
     for r in rows:
-        missing = [k for k in (*KEY, "normalized_return_mean", "episodes") if k not in r]
+        missing = [k for k in NEEDS if k not in r]
         if missing:
             raise KeyError(f"{path}: a row lacks {missing}")
-        out[tuple(r[k] for k in KEY)] = r
+        out[setting_key(r)] = r
     return out
 
 
@@ -53,16 +64,15 @@ def aggregate(prefix: str, seeds: list[int]) -> list[dict]:
     for key in settings:
         missing = [str(seed_file(prefix, s)) for s in seeds if key not in tables[s]]
         if missing:
-            raise KeyError(f"setting {dict(zip(KEY, key))} is missing from {missing}")
+            raise KeyError(f"setting {setting_label(key)} is missing from {missing}")
         means = [tables[s][key]["normalized_return_mean"] for s in seeds]
         n = len(means)
-        mean = sum(means) / n
-        std = math.sqrt(sum((m - mean) ** 2 for m in means) / (n - 1)) if n > 1 else float("nan")
+        mean, se = mean_se(means)  # over the training seeds; NaN for one seed
         first = tables[seeds[0]][key]
         rows.append({
-            "table": Path(prefix).name, **dict(zip(KEY, key)), "seeds": n,
+            "table": Path(prefix).name, **{k: v for k, v in key if v is not None}, "seeds": n,
             "episodes_total": sum(tables[s][key]["episodes"] for s in seeds),
-            "normalized_return_mean": mean, "seed_std": std, "seed_se": std / math.sqrt(n) if n > 1 else float("nan"),
+            "normalized_return_mean": mean, "seed_std": se * math.sqrt(n), "seed_se": se,
             "per_seed": " ".join(f"{m:.4f}" for m in means),
             "dataset_normalized_return": first.get("dataset_normalized_return"),
             "ref_scores": first.get("ref_scores"),
@@ -80,13 +90,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows = [r for prefix in args.prefixes for r in aggregate(prefix, args.seeds)]
     except (FileNotFoundError, KeyError, ValueError) as e:
         sys.exit(f"rl_seed_table: {e.args[0] if isinstance(e, KeyError) else e}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
-    with out.with_suffix(".csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    if not rows:
+        sys.exit("rl_seed_table: the tables hold no rows")
+    write_table(rows, args.out)
     print(f"{'table':32s} {'rtg':>4s} {'w':>4s} {'nu':>4s} {'mean':>7s} {'+-se':>7s} {'std':>7s}  per seed            data")
     for r in rows:
         print(f"{r['table']:32s} {r['rtg']:4.2f} {r['guidance']:4.1f} {r['noise_std']:4.1f} {r['normalized_return_mean']:7.4f} "

@@ -12,10 +12,13 @@ their floors, and the continuation's speaker similarity (own prompt / other voic
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gf.evaluation.table import write_table  # noqa: E402
 
 MODES = ("text-only", "continuation")
 SOLVERS = ("euler", "ancestral")
@@ -98,15 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = [lever_row(args.folder, lever, args.callback_step) for lever in args.levers]
     print(markdown(rows, args.callback_step))
     if args.out is not None:
-        flat = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in r.items()} for r in rows]
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.with_suffix(".json").write_text(json.dumps(flat, indent=2) + "\n")
-        keys = list(dict.fromkeys(k for r in flat for k in r))
-        with args.out.with_suffix(".csv").open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows([{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in r.items()} for r in flat])
-        print(f"wrote {args.out.with_suffix('.csv')}, {args.out.with_suffix('.json')}", file=sys.stderr)
+        csv_path, json_path = write_table(rows, args.out)  # the (own, other) similarity pairs as lists
+        print(f"wrote {csv_path}, {json_path}", file=sys.stderr)
     return 0
 
 

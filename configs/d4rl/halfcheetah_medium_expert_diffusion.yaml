@@ -36,9 +36,7 @@ trainer:
         episodes: 10
         max_episode_steps: 1000
         rtg: 0.5
-        guidance: 2.0
-        solver: ddpm
-        steps: 200
+        sampling: {}  # the model's sampling (model.init_args.sampling)
         weights: ema  # the averaged weights, which the checkpoint holds
 model:
   class_path: tasks.rl.module.DiffusionPlanner

@@ -36,9 +36,7 @@ trainer:
         episodes: 4
         max_episode_steps: 200
         rtg: 0.5
-        guidance: 2.0
-        solver: ddpm
-        steps: 20
+        sampling: {steps: 20}  # model.init_args.sampling with 20 steps: short rollouts
         weights: ema  # the averaged weights, which the checkpoint holds
 model:
   class_path: tasks.rl.module.DiffusionPlanner

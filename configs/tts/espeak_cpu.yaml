@@ -44,9 +44,7 @@ trainer:
       init_args:
         every_n_steps: 1000
         num_utterances: 24
-        guidance: 2.0
-        steps: 16
-        solver: euler
+        sampling: {solver: euler}  # model.init_args.sampling (w 2, 16 steps, sway:-1) with Euler steps
     - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.999

@@ -34,9 +34,7 @@ trainer:
       init_args:
         every_n_steps: 1500
         num_utterances: 8
-        guidance: 2.0
-        steps: 8
-        solver: midpoint
+        sampling: {steps: 8}  # model.init_args.sampling (midpoint, w 2) with 8 steps: NFE 16
     - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.999

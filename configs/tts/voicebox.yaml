@@ -31,9 +31,7 @@ trainer:
       init_args:
         every_n_steps: 50000
         num_utterances: 32
-        guidance: 1.8
-        steps: 16
-        solver: midpoint
+        sampling: {}  # the model's sampling (model.init_args.sampling: midpoint 16 steps, w 1.8)
     - class_path: gf.ema.EMAWeightAveraging
       init_args:
         decay: 0.9999

@@ -127,8 +127,8 @@ def _option_parser(name: str, opt):
 
 
 def _number(text: str, kind: type):
-    try:
-        return kind(float(text)) if kind is int else kind(text)
+    try:  # an integer option gets the number as written: Option.validate refuses 2.5 (never truncated)
+        return float(text) if kind is int else kind(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got "
                                          f"{text!r}") from None

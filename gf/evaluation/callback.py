@@ -11,6 +11,11 @@ The module evaluated is put in eval mode and its previous mode is restored in a 
 raises leaves training as it was. Under DDP the other ranks wait at their next collective while rank 0 evaluates:
 keep an evaluation short next to the process group's timeout (30 minutes by default).
 
+How a callback samples is the module's own default (``model.init_args.sampling``,
+:meth:`gf.module.GuidedFlowModule.default_spec`) with the callback's ``sampling`` -- fields of a
+:class:`gf.sampling.SampleSpec` -- over it: :meth:`check_sampling` checks them when the callback is built (an unknown
+field or a bad value names the callback and the field), :meth:`sample_spec` applies them to the evaluated module.
+
 Subclasses implement :meth:`evaluate` and log with :meth:`log_metrics`: the trainer's loggers at the global step,
 and, in a single-process run, ``trainer.callback_metrics`` (so that a ``ModelCheckpoint`` can monitor them). Under DDP
 only rank 0 has the values, so they are not put there: a ``ModelCheckpoint`` monitoring them on every rank would
@@ -104,6 +109,56 @@ class PeriodicEval(Callback):
     def on_train_end(self, trainer, pl_module) -> None:
         if self.at_end:
             self.run(trainer, pl_module, "final")
+
+    # --- how the callback samples ----------------------------------------------------------------------------------
+    def check_sampling(self, sampling: Mapping[str, Any] | None, own: Mapping[str, str] | None = None) -> dict:
+        """``sampling`` (SampleSpec fields over the module's default spec; ``None``: none) checked now, so that a bad
+        field fails when the config is read: ``ValueError("RolloutEvalCallback sampling.steps: ...")``. ``own`` maps
+        the fields the callback sets with an argument of its own (a guidance sweep) to that argument's name; giving
+        them here is an error naming it. A ``None`` value leaves the module's value (except for an option whose
+        values include ``None``, such as ``clip_x1``)."""
+        from gf.sampling.base import COMMON_FIELDS
+        from gf.sampling.spec import SampleSpec
+
+        who = type(self).__name__
+        if sampling is None:
+            return {}
+        if not isinstance(sampling, Mapping):
+            raise ValueError(f"{who} sampling must be a mapping of gf.sampling.SampleSpec fields (solver: euler, "
+                             f"steps: 10, ...), got {type(sampling).__name__}")
+        sampling = dict(sampling)
+        declared = SampleSpec.declared_options()
+        fields = (*COMMON_FIELDS, *declared)
+        unknown = sorted(set(sampling) - set(fields), key=str)
+        if unknown:
+            raise ValueError(f"{who} sampling: no gf.sampling.SampleSpec field {', '.join(map(repr, unknown))}; "
+                             f"its fields: {', '.join(fields)}")
+        for name, arg in (own or {}).items():
+            if name in sampling:
+                raise ValueError(f"{who} sampling.{name}: {who} sets it with its own {arg!r} argument; give it there")
+        given = {k: v for k, v in sampling.items() if v is not None or (k in declared and declared[k].nullable)}
+        solver = given.get("solver", "euler")
+        for name in sorted(given, key=lambda k: k != "solver"):  # each field on its own, so the error names it
+            try:
+                SampleSpec(**({"solver": solver} if name != "solver" else {}), **{name: given[name]})
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{who} sampling.{name}: {e}") from None
+        try:
+            SampleSpec(**given)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{who} sampling: {e}") from None
+        return sampling
+
+    def sample_spec(self, module, **changes: Any):
+        """The :class:`gf.sampling.SampleSpec` of this callback's samples from ``module``: its default spec with
+        ``self.sampling`` (:meth:`check_sampling`), then ``changes``, over it."""
+        from gf.sampling.spec import SampleSpec
+
+        declared = SampleSpec.declared_options()
+        values = {**getattr(self, "sampling", {}), **changes}
+        nulls = {k: None for k, v in values.items() if v is None and k in declared and declared[k].nullable}
+        spec = module.resolve_spec(None, **values)  # None values: the module's
+        return spec.replace(**nulls) if nulls else spec
 
     # --- logging ---------------------------------------------------------------------------------------------------
     @staticmethod

@@ -142,8 +142,10 @@ def _metric(row: Mapping[str, Any], metric: str) -> float:
 def cells(runs: Mapping[Any, Sequence[Mapping[str, Any]]], *, where: Where = None, by: Sequence[str] = ()) -> list[Cell]:
     """Every setting of ``runs``' rows (those ``where`` keeps) as a :class:`Cell`, told apart also by the ``by``
     fields outside the setting (a task's ``mode``), in the order first seen (the first run's rows first). Two rows
-    of one run in one cell are an error naming it and the fields they differ in (a task setting that the caller
-    must pick with ``where`` or ``by``)."""
+    of one run in one cell from different code (``code_sha``: a table keeps the rows of an earlier code when a
+    resumed run measures the cell again) give the later one, or the one that records its code; two from the same
+    code are an error naming the cell and the fields they differ in (a task setting that the caller must pick with
+    ``where`` or ``by``)."""
     from gf.sampling import row_value
 
     keep = _where(where)
@@ -158,6 +160,10 @@ def cells(runs: Mapping[Any, Sequence[Mapping[str, Any]]], *, where: Where = Non
             per_run = found.setdefault(key, {})
             if run in per_run:
                 other = per_run[run]
+                if other.get("code_sha") != row.get("code_sha"):  # one measured again by newer code (a table
+                    if row.get("code_sha") or not other.get("code_sha"):  # keeps the earlier row): take the later
+                        per_run[run] = row                            # row, or the one that records its code
+                    continue
                 differ = [k for k in dict.fromkeys([*other, *row]) if k not in ("cell_key", "reused")
                           and other.get(k) != row.get(k) and not isinstance(row.get(k, other.get(k)), (list, dict))]
                 raise ValueError(f"run {run} has two rows of {setting_label(key[0] + key[1])}: they differ in "

@@ -49,7 +49,7 @@ except ImportError:  # not POSIX (Windows): one writer per table
     fcntl = None
 
 __all__ = ["ResultTable", "cell_key", "atomic_write_text", "atomic_write_bytes", "plain", "write_table", "format_table",
-           "identity_fields", "row_identity", "ddim_convention"]
+           "identity_fields", "row_identity", "ddim_convention", "series_key", "series_label"]
 
 
 def plain(value: Any) -> Any:
@@ -394,3 +394,65 @@ def row_identity(row: Mapping[str, Any], ignore: Sequence[str] = ()) -> tuple:
     from gf.sampling import row_value
 
     return tuple(str(row_value(row, k)) for k in identity_fields() if k not in ignore)
+
+
+#: the fields of a row besides the spec's that say which model a plotted series is of (its method and training step)
+_SERIES_RUN = ("method", "step")
+_SERIES_SHORT = {"guidance": "w"}
+
+
+def _hashable(value: Any) -> Any:
+    return tuple(_hashable(v) for v in value) if isinstance(value, list) else value
+
+
+def series_key(row: Mapping[str, Any], exclude: Sequence[str] = ("guidance", "steps", "seed")) -> tuple:
+    """The series (a curve, a panel) a result row belongs to: ``((field, value), ...)`` over its ``method``,
+    training ``step``, the spec's common fields (:data:`gf.sampling.COMMON_FIELDS`: solver, precision, noise std,
+    ...) and every option its solver reads (from the sampler registry: a new option is a field of the key), less
+    ``exclude`` (by default what a plot puts on its axes or over lines: guidance, steps, seed). Values are
+    :func:`gf.sampling.row_value` (an option left out of rows at its default has it: ``time_grid`` ``uniform``), so
+    rows written before an option existed join the curve of its default. A row of a sampler this code does not know
+    keys on the common fields only. Hashable."""
+    from gf.sampling import COMMON_FIELDS, reads, row_value
+
+    try:
+        read = reads(row.get("solver"))
+    except ValueError:
+        read = ()
+    fields = [f for f in dict.fromkeys((*_SERIES_RUN, *COMMON_FIELDS, *read)) if f not in exclude]
+    return tuple((f, _hashable(row_value(dict(row), f))) for f in fields)
+
+
+def series_label(key: Sequence[tuple[str, Any]], among: Iterable[Sequence[tuple[str, Any]]] | None = None) -> str:
+    """A :func:`series_key` as text: ``DDPM (ddim, clip 1.0, raw) step 6000``. The solver's options: by their short
+    name (``T``, ``clip``, ``w(t)``, ``grid``), a choice without one by its value, any other only where it is not its
+    default; an option without a value (a nullable one at ``None``: no clipping) and one left out of rows at its
+    default (the uniform grid) are not shown. The other fields (precision, noise std, guidance, ...) are shown only
+    where their value differs between the keys of ``among`` (the series plotted together), so a label says what
+    tells its curve apart without repeating what all share."""
+    from gf.sampling import all_options
+
+    declared = all_options()
+    values = dict(key)
+    others = [dict(k) for k in (among or ())]
+    parts = [str(values["solver"])] if values.get("solver") is not None else []
+    rest = []
+    for name, value in key:
+        if name in _SERIES_RUN or name == "solver":
+            continue
+        opt = declared.get(name)
+        if opt is None:  # a common field: where it tells the series apart
+            if len({str(o.get(name)) for o in others} | {str(value)}) > 1:
+                rest.append(f"{_SERIES_SHORT.get(name, name)} {value}")
+        elif value is None or (opt.omit_default and value == opt.default):
+            continue
+        elif opt.short is not None:
+            parts.append(f"{opt.short} {value}")
+        elif opt.choices is not None:
+            parts.append(str(value))
+        elif value != opt.default:
+            parts.append(f"{name} {value}")
+    inner = ", ".join(parts + rest)
+    method = values.get("method")
+    text = f"{method} ({inner})" if method is not None and inner else str(method) if method is not None else inner
+    return text + (f" step {values['step']}" if values.get("step") is not None else "")

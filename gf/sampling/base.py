@@ -78,7 +78,7 @@ class Option:
             if not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
         elif self.type is int:
-            if isinstance(value, bool) or not float(value).is_integer():
+            if isinstance(value, bool) or not _is_integral(value):
                 raise ValueError(f"{name} must be {self.expects()}, got {value!r}")
             value = int(value)
         else:
@@ -97,6 +97,13 @@ class Option:
         if self.choices is not None:
             what = "one of " + ", ".join(map(str, self.choices))
         return what + (" or None" if self.nullable else "")
+
+
+def _is_integral(value: Any) -> bool:
+    try:
+        return float(value).is_integer()
+    except (TypeError, ValueError):
+        return False
 
 
 def _is_number_text(value: Any) -> bool:

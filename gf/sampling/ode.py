@@ -208,8 +208,9 @@ class AdaptiveSolver(Sampler):
     Options = ToleranceOptions
 
     def sample(self, problem: SamplingProblem) -> "ODESolution":
-        return odeint(problem.velocity, problem.x0, method=self.name, known=problem.known, atol=self.options.atol,
-                      rtol=self.options.rtol, return_trajectory=problem.return_trajectory)
+        # a given grid is the output times (default [0, 1]); the steps are the method's own
+        return odeint(problem.velocity, problem.x0, method=self.name, t_grid=problem.time_grid(), known=problem.known,
+                      atol=self.options.atol, rtol=self.options.rtol, return_trajectory=problem.return_trajectory)
 
 
 for _method in ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun"):

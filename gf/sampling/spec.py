@@ -51,6 +51,8 @@ class SampleSpec:
     ``steps`` is ``None`` for adaptive methods. ``guidance`` is a weight, a schedule spec string such as
     ``"interval:2.0:0.2:0.8"`` or a :class:`gf.guidance.schedules.GuidanceSchedule`
     (:func:`gf.guidance.schedules.parse_guidance`). Immutable and hashable; :meth:`replace` makes a changed copy.
+    Two specs are equal when every field is (options the solver does not read included); :meth:`fields` -- what
+    rows and keys hold -- leaves those out, so specs that differ only there have the same key.
     """
 
     __slots__ = ("_values",)

@@ -4,14 +4,13 @@ and FID on a few samples, with the EMA weights by default."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 
 from gf.evaluation import PeriodicEval, SampleSpec, require_reference_images
 from gf.plotting import plot_samples
-from gf.precision import check_precision
 from gf.evaluation.sweep import sample_sweep, sweep_batches
 
 __all__ = ["SampleGridCallback", "FIDCallback", "image_grid"]
@@ -24,9 +23,13 @@ def image_grid(samples: torch.Tensor, nrow: int) -> torch.Tensor:
     return make_grid(((samples.clamp(-1, 1) + 1) / 2).float(), nrow=nrow, padding=1)
 
 
-def _spec(module, solver: str, steps: int, seed: int, precision: str | None) -> SampleSpec:
-    spec = module.default_spec().replace(solver=solver, steps=steps, seed=seed)
-    return spec.replace(precision=precision) if precision is not None else spec
+#: the spec fields an image callback sets with its own arguments (the guidance sweep, the samples' seed)
+_OWN = {"guidance": "guidance", "seed": "seed"}
+
+
+def _how(spec: SampleSpec) -> str:
+    """``midpoint 10 steps`` / ``dopri5``: the sampler of a grid's title."""
+    return spec.solver + (f" {spec.steps} steps" if spec.steps is not None else "")
 
 
 class SampleGridCallback(PeriodicEval):
@@ -34,36 +37,36 @@ class SampleGridCallback(PeriodicEval):
     guidance weight (the same noise for every weight) and log the grid (rows = classes, a block of ``per_class``
     columns per weight) to TensorBoard and to ``{default_root_dir}/samples/step_{N}.png`` (``final.png`` at the end).
 
-    ``weights`` (``ema``, the default, or ``raw``: :class:`gf.evaluation.PeriodicEval`). ``precision`` (``"32"``,
-    ``"bf16"``; default: the module's ``sampling.precision``) is the grid's sampling precision (:mod:`gf.precision`).
-    FID during training is :class:`FIDCallback`.
+    ``sampling``: the grid's sampler as fields of a :class:`gf.sampling.SampleSpec` (``solver``, ``steps``,
+    ``precision``, ...) over the module's own ``sampling`` spec (``{}``/``None``: the module's); ``guidance`` (the
+    weights swept) and ``seed`` are this callback's own arguments. ``weights`` (``ema``, the default, or ``raw``:
+    :class:`gf.evaluation.PeriodicEval`). FID during training is :class:`FIDCallback`.
     """
 
-    def __init__(self, guidance: Sequence[float | str] = (1.0, 2.0, 3.0), every_n_steps: int = 1000, steps: int = 20,
-                 solver: str = "midpoint", num_classes: int = 10, seed: int = 0, per_class: int = 8,
-                 precision: str | None = None, weights: str = "ema") -> None:
+    def __init__(self, guidance: Sequence[float | str] = (1.0, 2.0, 3.0), every_n_steps: int = 1000,
+                 sampling: dict[str, Any] | None = None, num_classes: int = 10, seed: int = 0, per_class: int = 8,
+                 weights: str = "ema") -> None:
         super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=True)
         if per_class < 1:
             raise ValueError(f"SampleGridCallback: per_class must be >= 1, got {per_class}")
         self.per_class = int(per_class)
-        self.guidance, self.steps, self.solver = list(guidance), steps, solver
+        self.guidance, self.sampling = list(guidance), self.check_sampling(sampling, own=_OWN)
         self.num_classes, self.seed = num_classes, seed
-        self.precision = check_precision(precision, "SampleGridCallback precision") if precision is not None else None
         self._grid = None
 
     def evaluate(self, trainer, pl_module, module, step: int, tag: str) -> None:
         cond = torch.arange(self.num_classes).repeat_interleave(self.per_class)
         reused = self._grid is not None and self._grid[0] == step  # final == the last periodic grid
         if reused:
-            res = self._grid[1]
+            spec, res = self._grid[1]
         else:
-            res = sample_sweep(module, self.guidance, cond,
-                               spec=_spec(module, self.solver, self.steps, self.seed, self.precision))
-            self._grid = (step, res)
+            spec = self.sample_spec(module, seed=self.seed)
+            res = sample_sweep(module, self.guidance, cond, spec=spec)
+            self._grid = (step, (spec, res))
         out = Path(trainer.default_root_dir) / "samples"
         precision = res.meta["precision"]
         plot_samples(res.samples, res.guidance, cond, out / f"{tag}.png", nfe=res.nfe,
-                     title=f"step {step}, {self.solver} {self.steps} steps ({self.weights.upper()}"
+                     title=f"step {step}, {_how(spec)} ({self.weights.upper()}"
                            f"{', ' + precision if precision != '32' else ''})", per_class=self.per_class)
         if reused:
             return
@@ -89,22 +92,26 @@ class FIDCallback(PeriodicEval):
     (default ``{default_root_dir}/fid_refs``); ``ref_stats`` takes a published statistics file instead
     (:func:`tasks.image.metrics.read_stats_file`). Runs on rank 0 (other ranks wait at their next collective): keep
     ``num_samples`` small during training; the paper's 50,000-sample FID is ``gf evaluate --task image``.
+
+    ``sampling``: the sampler as fields of a :class:`gf.sampling.SampleSpec` (``solver``, ``steps``, ``precision``,
+    ...) over the module's own ``sampling`` spec (``{}``/``None``: the module's); ``guidance`` (the weights swept)
+    and ``seed`` are this callback's own arguments.
     """
 
     def __init__(self, every_n_steps: int = 10000, num_samples: int = 1000, guidance: Sequence[float | str] = (1.0,),
-                 steps: int = 20, solver: str = "midpoint", seed: int = 0, batch_size: int = 250,
+                 sampling: dict[str, Any] | None = None, seed: int = 0, batch_size: int = 250,
                  ref_split: str = "train", ref_num: int | None = 10000, ref_stats: str | None = None,
                  ref_cache: str | None = None, inception: str | None = None, classifier: str | None = None,
-                 precision: str | None = None, weights: str = "ema", at_end: bool = False) -> None:
+                 weights: str = "ema", at_end: bool = False) -> None:
         super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=at_end)
         if num_samples < 2:
             raise ValueError(f"FIDCallback: num_samples must be >= 2, got {num_samples}")
-        self.num_samples, self.guidance, self.steps, self.solver = int(num_samples), list(guidance), steps, solver
+        self.num_samples, self.guidance = int(num_samples), list(guidance)
+        self.sampling = self.check_sampling(sampling, own=_OWN)
         self.seed, self.batch_size = seed, int(batch_size)
         self.ref_split, self.ref_num, self.ref_stats, self.ref_cache = ref_split, ref_num, ref_stats, ref_cache
         self.inception, self.classifier = inception, classifier
         self.metric = "fd" if classifier else "fid"
-        self.precision = check_precision(precision, "FIDCallback precision") if precision is not None else None
         self._extractor = self._ref = None
         self.history: list[tuple[int, dict]] = []
 
@@ -129,7 +136,7 @@ class FIDCallback(PeriodicEval):
             self._setup(trainer, device)
         num_classes = int(trainer.datamodule.num_classes)
         labels = torch.arange(self.num_samples) % num_classes
-        base = _spec(module, self.solver, self.steps, self.seed, self.precision)
+        base = self.sample_spec(module, seed=self.seed)
         specs = [base.replace(guidance=w) for w in self.guidance]
         moments = [FeatureMoments(self._extractor.num_features) for _ in specs]
         for _, _, sols in sweep_batches(module, specs, labels, batch_size=self.batch_size):

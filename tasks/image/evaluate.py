@@ -30,9 +30,9 @@ import torch
 
 from gf.evaluation.data import ReferenceImages, datamodule_from_checkpoint, require_reference_images
 from gf.evaluation.sweep import sweep_batches
-from gf.evaluation.table import ResultTable, row_identity
+from gf.evaluation.table import ResultTable, row_identity, series_key
+from gf.evaluation.table import series_label as _series_label
 from gf.evaluation.task import Cell, EvaluationTask
-from gf.sampling import all_options, reads, row_value
 from tasks.image.classifier import load_classifier
 from tasks.image.metrics import (ClassifierFeatures, FeatureMoments, InceptionFeatures, agreement_counts,
                                  file_digest, frechet_distance, read_stats_file, reference_stats)
@@ -248,36 +248,17 @@ def lowest_seed(rows: list[dict]) -> list[dict]:
 
 
 def series(row: dict) -> tuple:
-    """A plotted series: method, training step, solver and every option the solver reads (from the sampler
-    registry: a DDIM row's convention, a path sampler's clipping and temperature, the SDE's coefficient, the time
-    grid, ...): what changes its samples besides w and NFE."""
-    try:
-        read = reads(row["solver"])
-    except ValueError:  # a row of a sampler this code does not have
-        read = ()
-    declared = all_options()
-    options = tuple((n, row_value(row, n)) for n in read
-                    if (row_value(row, n) is not None or declared[n].nullable)
-                    and not (declared[n].omit_default and row_value(row, n) == declared[n].default))
-    return (row["method"], row.get("step"), row["solver"], options)
+    """A plotted series (:func:`gf.evaluation.table.series_key`): method, training step, solver, precision, noise
+    std and every option the solver reads (from the sampler registry: a DDIM row's convention, a path sampler's
+    clipping and temperature, the SDE's coefficient, the time grid, ...): what changes its samples besides w and
+    NFE."""
+    return series_key(row)
 
 
-def series_label(key: tuple) -> str:
-    """``DDPM (ddim, from_x1, clip 1.0) step 6000``: an option by its short name (``T``, ``clip``, ``w(t)``,
-    ``grid``), a choice without one by its value, any other only where it is not its default."""
-    method, step, solver, options = key
-    declared = all_options()
-    parts = [solver]
-    for name, value in options:
-        opt = declared.get(name)
-        shown = "none" if value is None else str(value)
-        if opt is None or opt.short is not None:
-            parts.append(f"{opt.short if opt is not None else name} {shown}")
-        elif opt.choices is not None:
-            parts.append(shown)
-        elif value != opt.default:
-            parts.append(f"{name} {shown}")
-    return f"{method} ({', '.join(parts)})" + (f" step {step}" if step is not None else "")
+def series_label(key: tuple, among=None) -> str:
+    """``DDPM (ddim, clip 1.0, from_x1) step 6000`` (:func:`gf.evaluation.table.series_label`; ``among``: the
+    series plotted together, whose differing precision or noise std the label then names)."""
+    return _series_label(key, among)
 
 
 def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
@@ -301,7 +282,7 @@ def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
             pts = sorted((r["guidance"], r[metric]) for r in sub if r["nfe"] == nfe and not isinstance(r["guidance"], str))
             if pts:
                 ax.plot(*zip(*pts), marker="o", label=f"NFE {nfe:g}")
-        ax.set_title(series_label(key), fontsize=8)
+        ax.set_title(series_label(key, keys), fontsize=8)
         ax.set_xlabel("guidance weight w")
         ax.set_ylabel(metric)
         ax.legend(fontsize=7)
@@ -321,7 +302,7 @@ def plot_sweep(rows: list[dict], out: str | Path, metric: str) -> list[Path]:
                 if vals:
                     best.append((nfe, min(vals) if lower_better else max(vals)))
             if best:
-                ax.plot(*zip(*best), marker="o", label=series_label(key))
+                ax.plot(*zip(*best), marker="o", label=series_label(key, keys))
         ax.set_xlabel("NFE")
         ax.set_ylabel(f"best {metric} over w")
         ax.set_xscale("log")

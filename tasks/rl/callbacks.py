@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from gf.evaluation import PeriodicEval
-from gf.guidance.schedules import parse_guidance
 from tasks.rl.planner import PlanSettings
 
 __all__ = ["RolloutEvalCallback"]
@@ -22,19 +23,22 @@ class RolloutEvalCallback(PeriodicEval):
     process group's timeout (30 min by default). ``max_episode_steps`` keeps it short; the logged return is
     normalized with D4RL's reference scores over that shorter horizon, so it tracks progress and is not comparable
     with full-length evaluations.
+
+    ``sampling``: the planner's sampling for these rollouts, as fields of a :class:`gf.sampling.SampleSpec`
+    (``solver``, ``steps``, ``guidance``, ``temperature``, ...) over the module's own ``sampling`` spec
+    (``{}``/``None``: the module's, which ``gf evaluate --task rl`` also starts from); checked when the callback is
+    built. ``seed`` is the episodes' seed.
     """
 
-    def __init__(self, every_n_steps: int = 5000, episodes: int = 4, rtg: float = 0.8, guidance: float | str = 1.5,
-                 steps: int = 10, solver: str | None = None, noise_std: float = 1.0, temperature: float | None = None,
-                 max_episode_steps: int | None = 200, seed: int = 0, env_id: str | None = None,
-                 weights: str = "ema") -> None:
+    def __init__(self, every_n_steps: int = 5000, episodes: int = 4, rtg: float = 0.8,
+                 sampling: dict[str, Any] | None = None, max_episode_steps: int | None = 200, seed: int = 0,
+                 env_id: str | None = None, weights: str = "ema") -> None:
         super().__init__(every_n_steps=every_n_steps, weights=weights)
         if every_n_steps < 1 or episodes < 1:
             raise ValueError("RolloutEvalCallback needs every_n_steps >= 1 and episodes >= 1")
         self.episodes, self.seed, self.env_id, self.max_episode_steps = episodes, seed, env_id, max_episode_steps
         self.rtg = float(rtg)
-        self.sampling = dict(guidance=parse_guidance(guidance), steps=steps, solver=solver, noise_std=noise_std,
-                             temperature=temperature)
+        self.sampling = self.check_sampling(sampling)
         self.history: list[tuple[int, float]] = []
 
     def evaluate(self, trainer, pl_module, module, step: int, tag: str) -> None:
@@ -42,7 +46,7 @@ class RolloutEvalCallback(PeriodicEval):
 
         meta = pl_module.rl_meta
         env_id = self.env_id or meta.get("env_id")
-        spec = pl_module.resolve_spec(None, **self.sampling)
+        spec = self.sample_spec(pl_module)
         settings = PlanSettings(spec=spec, rtg=self.rtg)
         m = evaluate_settings(module, settings, env_id, self.episodes, self.seed, self.max_episode_steps,
                               progress=False, meta=meta, idm=pl_module.inverse_dynamics())

@@ -5,11 +5,16 @@ eval mode restored), the first ``num_utterances`` validation utterances are synt
 (durations predicted, no prompt), vocoded, transcribed by the ASR judge and scored against their text: ``val/wer``.
 The floor (the same utterances' ground-truth mels through the same vocoder and ASR) is logged once as
 ``val/wer_floor``. Skipped (with a warning) when the ASR judge is missing or the data has no manifest (shards).
+
+``sampling``: the syntheses' sampling as fields of a :class:`gf.sampling.SampleSpec` (``solver``, ``steps``,
+``guidance``, ...) over the module's own ``sampling`` spec (``{}``/``None``: the module's, which ``gf evaluate --task
+tts`` also starts from); checked when the callback is built. ``seed`` seeds the syntheses' noise.
 """
 
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import torch
 
@@ -20,12 +25,11 @@ __all__ = ["WERCallback"]
 
 
 class WERCallback(PeriodicEval):
-    def __init__(self, every_n_steps: int = 1000, num_utterances: int = 8, guidance: float | str = 2.0,
-                 steps: int = 16, solver: str = "midpoint", vocoder: str = "griffinlim", seed: int = 0,
-                 weights: str = "ema") -> None:
+    def __init__(self, every_n_steps: int = 1000, num_utterances: int = 8, sampling: dict[str, Any] | None = None,
+                 vocoder: str = "griffinlim", seed: int = 0, weights: str = "ema") -> None:
         super().__init__(every_n_steps=every_n_steps, weights=weights)
         self.num_utterances = int(num_utterances)
-        self.guidance, self.steps, self.solver, self.vocoder_spec, self.seed = guidance, steps, solver, vocoder, seed
+        self.sampling, self.vocoder_spec, self.seed = self.check_sampling(sampling), vocoder, seed
         self._judge = None
         self._floor_logged = False
         self._disabled = False
@@ -65,7 +69,7 @@ class WERCallback(PeriodicEval):
         sr = fe.sample_rate
         refs = [u.text for u in utts]
         ids = [pl_module.phone_ids([p for p, _, _ in u.phones]) for u in utts]
-        spec = pl_module.resolve_spec(None, guidance=self.guidance, steps=self.steps, solver=self.solver)
+        spec = self.sample_spec(pl_module)
         out = module.synthesize(ids, spec=spec, generator=generator(self.seed))
         hyps = [self._judge.transcribe(vocoder(module.denormalize(m).cpu()).numpy(), sr) for m in out.mels]
         metrics = {"val/wer": word_error_rate(refs, hyps)}

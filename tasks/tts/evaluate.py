@@ -227,21 +227,44 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
 
 
 def _setting_tag(spec, several: bool) -> str:
-    """A folder name for one setting's wavs: ``w2.2`` when only the guidance varies, else ``sde8_T0.5_w2.2``
-    (``euler16_sway-1_w2`` on a sway grid);
-    no ':' (a schedule's spec ``interval:2:0.2:0.8`` becomes ``winterval_2_0.2_0.8``)."""
-    label = spec.label
-    w = label.replace(":", "_") if isinstance(label, str) else f"{label:g}"
+    """A folder name for one setting's wavs: ``w2.2`` when only the guidance varies, else the solver and steps, each
+    option the solver reads (from the sampler registry; by its short name, ``T0.5``, ``grid-sway_-1``, or its name,
+    ``ddim_eps-raw``) -- an option with a short name always, any other, the noise std (``nu``) and the precision
+    (``p``) only away from their defaults -- then the guidance: ``sde8_T0.5_wt-sigma_w2.2``. Numbers are exact
+    (:func:`gf.labels.exact_number`), so two settings never share a folder. Filesystem-safe: ``:`` becomes ``_``
+    (a schedule ``interval:2:0.2:0.8`` is ``winterval_2_0.2_0.8``); a value with other unsafe characters gets a
+    hash of itself."""
+    import hashlib
+    import re
+
+    from gf.labels import exact_number
+    from gf.sampling import SampleSpec, all_options, reads
+
+    def text(value) -> str:
+        raw = exact_number(value) if isinstance(value, float) else str(value)
+        safe = re.sub(r"[^A-Za-z0-9.+_-]", "_", raw)
+        if re.search(r"[^A-Za-z0-9.+_:-]", raw):  # not only ':' replaced: keep two such values apart
+            safe += "-" + hashlib.sha256(raw.encode()).hexdigest()[:8]
+        return safe
+
+    def part(tag: str, value) -> str:
+        return f"{tag}{text(value)}" if isinstance(value, (int, float)) else f"{tag}-{text(value)}"
+
+    w = f"w{text(spec.label)}"
     if not several:
-        return f"w{w}"
+        return w
     parts = [f"{spec.solver}{spec.steps if spec.steps is not None else ''}"]
-    if spec.fields().get("temperature") is not None:
-        parts.append(f"T{spec.temperature:g}")
-    if spec.fields().get("sde_diffusion") is not None:
-        parts.append(spec.sde_diffusion)
-    if spec.fields().get("time_grid") is not None:
-        parts.append(spec.time_grid.replace(":", ""))
-    return "_".join(parts + [f"w{w}"])
+    fields, declared = spec.fields(), all_options()
+    for name in reads(spec.solver):
+        opt, value = declared[name], fields.get(name)
+        if name not in fields or value is None or (value == opt.default and opt.short is None):
+            continue  # left out of rows at its default (the uniform grid), unset (no clipping), or at its default
+        parts.append(part(re.sub(r"[^A-Za-z0-9_]", "", opt.short or name), value))
+    default = SampleSpec()
+    for tag, name in (("nu", "noise_std"), ("p", "precision")):
+        if fields[name] != getattr(default, name):
+            parts.append(part(tag, fields[name]))
+    return "_".join(parts + [w])
 
 
 @dataclass
