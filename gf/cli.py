@@ -246,6 +246,8 @@ def _sample_checkpoint(args: argparse.Namespace, ctx) -> dict:
     from gf.plotting import plot_samples
     from gf.evaluation.sweep import class_conditions, load_module, resolve_checkpoint, sample_sweep, save_samples
 
+    if args.out and Path(args.out).suffix not in (".pt", ".npz"):  # before minutes of sampling, not after
+        raise ValueError(f"--out {args.out}: the samples file must end in .pt or .npz")
     ckpt = resolve_checkpoint(args.ckpt)
     module = load_module(ckpt, device=ctx.resolve_device(args.device), trust=args.trust_checkpoint or None)
     specs = sampling_specs(args, module, announce=ctx.is_main)

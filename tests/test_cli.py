@@ -162,3 +162,14 @@ def test_thread_setting_is_validated(tmp_path):
     proc = gf("--help", cwd=tmp_path, check=False, env={"GF_NUM_THREADS": "two"})
     assert proc.returncode != 0 and "GF_NUM_THREADS" in proc.stderr
     assert gf("--help", cwd=tmp_path, env={"GF_NUM_THREADS": "1"}).returncode == 0
+
+
+def test_gf_sample_refuses_a_bad_out_before_it_loads_or_samples(tmp_path, capsys):
+    """A wrong --out suffix is said at once (it used to be said after the whole sweep had been sampled)."""
+    import pytest
+
+    from gf import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["sample", "--ckpt", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "s")])
+    assert e.value.code == 1 and "must end in .pt or .npz" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import contextlib
 import csv
 import io
 import json
+import re
 import math
 from pathlib import Path
 
@@ -230,7 +231,10 @@ def test_evaluate_stochastic_samplers_and_time_grids(run, tmp_path):
     assert got == {(s, g, None if s == "euler" else 0.5) for s in ("euler", "ancestral", "sde")
                    for g in ("uniform", "sway:-1")}
     assert all(r["nfe"] == 4 for r in rows)
-    assert (tmp_path / "stoch_audio" / "ancestral4_T0.5_sway-1_w2" / "0000.wav").is_file()
+    # one folder per setting (the precision, p-bf16, only where the machine chose bf16)
+    folders = sorted(d.name for d in (tmp_path / "stoch_audio").iterdir())
+    assert len(folders) == 6 and any(re.fullmatch(r"ancestral4_T0\.5_grid-sway_-1_(p-bf16_)?w2", f) for f in folders)
+    assert all((tmp_path / "stoch_audio" / f / "0000.wav").is_file() for f in folders)
 
 
 def test_evaluate_keys_the_data_by_content(run, corpus, tmp_path):

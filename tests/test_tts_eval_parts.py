@@ -339,15 +339,14 @@ def test_setting_tags_name_every_option_the_solver_reads_exactly_and_safely():
     """The folder of a setting's wavs (tasks/tts/evaluate.py): from the registry's options of its solver, with exact
     numbers, so settings that differ anywhere (beyond 6 significant digits too) never share a folder."""
     from gf.sampling import SampleSpec
-    from tasks.tts.evaluate import _setting_tag
 
     def tag(**kw):
-        return _setting_tag(SampleSpec(**kw), several=True)
+        return SampleSpec(**kw).tag()
 
     assert tag(solver="sde", steps=8, guidance=2.2, temperature=0.5) == "sde8_T0.5_wt-sigma_w2.2"
     assert tag(solver="euler", steps=16, guidance=2.0) == "euler16_w2"
     assert tag(solver="euler", steps=16, guidance=2.0, time_grid="sway:-1") == "euler16_grid-sway_-1_w2"
-    assert _setting_tag(SampleSpec(guidance="interval:2:0.2:0.8"), several=False) == "winterval_2_0.2_0.8"
+    assert SampleSpec(guidance="interval:2:0.2:0.8").tag(guidance_only=True) == "winterval_2_0.2_0.8"
     settings = [dict(solver="ancestral", steps=16, guidance=2.0, temperature=t) for t in (0.1234567, 0.1234568)]
     settings += [dict(solver="ddim", steps=8, guidance=2.0, clip_x1=c, ddim_eps=e)
                  for c in (None, 1.0) for e in ("raw", "from_x1")]

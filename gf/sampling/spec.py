@@ -168,6 +168,44 @@ class SampleSpec:
             out[name] = value
         return out
 
+    def tag(self, guidance_only: bool = False) -> str:
+        """A file or folder name for this setting (a sweep's wavs, images): the solver and steps, each option the
+        solver reads (by its short name, ``T0.5``, ``grid-sway_-1``, or its name, ``ddim_eps-raw``) -- an option
+        with a short name always, any other, the noise std (``nu``) and the precision (``p``) only away from their
+        defaults -- then the guidance: ``sde8_T0.5_wt-sigma_w2.2``; ``guidance_only``: ``w2.2``. Numbers are exact
+        (:func:`gf.labels.exact_number`), so two settings never share a name. Filesystem-safe: ``:`` becomes ``_``
+        (a schedule ``interval:2:0.2:0.8`` is ``winterval_2_0.2_0.8``); a value with other unsafe characters gets
+        a hash of itself."""
+        import hashlib
+        import re
+
+        from gf.labels import exact_number
+
+        def text(value) -> str:
+            raw = exact_number(value) if isinstance(value, float) else str(value)
+            safe = re.sub(r"[^A-Za-z0-9.+_-]", "_", raw)
+            if re.search(r"[^A-Za-z0-9.+_:-]", raw):  # not only ':' replaced: keep two such values apart
+                safe += "-" + hashlib.sha256(raw.encode()).hexdigest()[:8]
+            return safe
+
+        def part(tag: str, value) -> str:
+            return f"{tag}{text(value)}" if isinstance(value, (int, float)) else f"{tag}-{text(value)}"
+
+        w = f"w{text(self.label)}"
+        if guidance_only:
+            return w
+        parts = [f"{self.solver}{self.steps if self.steps is not None else ''}"]
+        fields, declared = self.fields(), all_options()
+        for name in reads(self.solver):
+            opt, value = declared[name], fields.get(name)
+            if name not in fields or value is None or (value == opt.default and opt.short is None):
+                continue  # left out of rows at its default (the uniform grid), unset (no clipping), or at its default
+            parts.append(part(re.sub(r"[^A-Za-z0-9_]", "", opt.short or name), value))
+        for tag, name in (("nu", "noise_std"), ("p", "precision")):
+            if fields[name] != _DEFAULTS[name]:
+                parts.append(part(tag, fields[name]))
+        return "_".join(parts + [w])
+
     def describe(self) -> str:
         """A short label for progress bars: ``sde 10 steps w=2 T=0.5``."""
         parts = [self.solver] + ([f"{self.steps} steps"] if self.steps is not None else [])

@@ -226,47 +226,6 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
     plt.close(fig)
 
 
-def _setting_tag(spec, several: bool) -> str:
-    """A folder name for one setting's wavs: ``w2.2`` when only the guidance varies, else the solver and steps, each
-    option the solver reads (from the sampler registry; by its short name, ``T0.5``, ``grid-sway_-1``, or its name,
-    ``ddim_eps-raw``) -- an option with a short name always, any other, the noise std (``nu``) and the precision
-    (``p``) only away from their defaults -- then the guidance: ``sde8_T0.5_wt-sigma_w2.2``. Numbers are exact
-    (:func:`gf.labels.exact_number`), so two settings never share a folder. Filesystem-safe: ``:`` becomes ``_``
-    (a schedule ``interval:2:0.2:0.8`` is ``winterval_2_0.2_0.8``); a value with other unsafe characters gets a
-    hash of itself."""
-    import hashlib
-    import re
-
-    from gf.labels import exact_number
-    from gf.sampling import SampleSpec, all_options, reads
-
-    def text(value) -> str:
-        raw = exact_number(value) if isinstance(value, float) else str(value)
-        safe = re.sub(r"[^A-Za-z0-9.+_-]", "_", raw)
-        if re.search(r"[^A-Za-z0-9.+_:-]", raw):  # not only ':' replaced: keep two such values apart
-            safe += "-" + hashlib.sha256(raw.encode()).hexdigest()[:8]
-        return safe
-
-    def part(tag: str, value) -> str:
-        return f"{tag}{text(value)}" if isinstance(value, (int, float)) else f"{tag}-{text(value)}"
-
-    w = f"w{text(spec.label)}"
-    if not several:
-        return w
-    parts = [f"{spec.solver}{spec.steps if spec.steps is not None else ''}"]
-    fields, declared = spec.fields(), all_options()
-    for name in reads(spec.solver):
-        opt, value = declared[name], fields.get(name)
-        if name not in fields or value is None or (value == opt.default and opt.short is None):
-            continue  # left out of rows at its default (the uniform grid), unset (no clipping), or at its default
-        parts.append(part(re.sub(r"[^A-Za-z0-9_]", "", opt.short or name), value))
-    default = SampleSpec()
-    for tag, name in (("nu", "noise_std"), ("p", "precision")):
-        if fields[name] != getattr(default, name):
-            parts.append(part(tag, fields[name]))
-    return "_".join(parts + [w])
-
-
 @dataclass
 class _Mode:
     """What one mode's cells share: the items, the left-out utterances, the mel panels and (once) the floor."""
@@ -448,7 +407,7 @@ class TTSTask(EvaluationTask):
         fe = module.frontend
         sr, hop = fe.sample_rate, fe.hop_length
         out = self.out_path(mode)
-        tag = _setting_tag(spec, several=len(self.specs()) > 1)
+        tag = spec.tag(guidance_only=len(self.specs()) == 1)
         starts = list(range(0, len(items), bs))
         local = []
         for b in self.progress(self.split(len(starts)), desc=cell.label, unit="batch"):
