@@ -46,7 +46,7 @@ from torch import Tensor, nn
 
 from gf.checkpoint import (check_state_dict, datamodule_class_path, datamodule_state, import_class, read_checkpoint,
                            resolve_checkpoint, trusted)
-from gf.sampling.spec import SampleSpec
+from gf.sampling.spec import SampleSpec, check_fields
 from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
@@ -311,22 +311,9 @@ class GuidedFlowModule(LightningModule):
         if not isinstance(sampling, Mapping):
             raise TypeError(f"{cls.__name__} sampling must be a mapping of SampleSpec fields (solver: euler, steps: "
                             f"10, ...), got {type(sampling).__name__}")
-        declared = SampleSpec.declared_options()
-        # an option left unset (None) where None is not a value of it takes the class default (a YAML ``ddim_eps: null``)
-        sampling = {k: v for k, v in dict(sampling).items()
-                    if not (v is None and k in declared and not declared[k].nullable)}
+        sampling = check_fields(sampling, cls.__name__, solver=cls.sampling_defaults.get("solver", "euler"))
         values = {**cls.sampling_defaults, **sampling}
         given = values.get("precision") is not None
-        if not given:
-            values.pop("precision", None)
-        solver = values.get("solver", "euler")
-        for name, value in values.items():  # each field on its own first, so the error names the one at fault
-            try:
-                SampleSpec(**({"solver": solver} if name != "solver" else {}), **{name: value})
-            except TypeError as e:
-                raise ValueError(f"{cls.__name__} sampling: {e}") from None
-            except ValueError as e:
-                raise ValueError(f"{cls.__name__} sampling.{name}: {e}") from None
         try:
             spec = SampleSpec(**{"precision": "32", **values})
         except (TypeError, ValueError) as e:

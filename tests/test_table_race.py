@@ -84,7 +84,7 @@ def test_a_row_another_process_recomputed_replaces_the_earlier_one(tmp_path):
     """One process after another (no race): a key of the earlier file that another process recomputed is written
     once, as its newer row; a key both computed is written once."""
     if os.environ.get("GF_RACE_TABLE"):
-        pytest.skip("the lock's own semantics")
+        pytest.skip("cannot run against the old table (GF_RACE_TABLE): it checks the lock, which that table lacks")
     from gf.evaluation.table import ResultTable
 
     ResultTable(tmp_path / "t").add({"v": 0}, key="earlier")
@@ -109,7 +109,7 @@ def test_a_row_another_process_recomputed_replaces_the_earlier_one(tmp_path):
 
 def test_the_lock_is_exclusive_and_its_file_goes(tmp_path):
     if os.environ.get("GF_RACE_TABLE"):
-        pytest.skip("the lock's own semantics")
+        pytest.skip("cannot run against the old table (GF_RACE_TABLE): it checks the lock, which that table lacks")
     from gf.evaluation.table import file_lock
 
     ctx = mp.get_context("spawn")

@@ -117,8 +117,8 @@ class PeriodicEval(Callback):
         the fields the callback sets with an argument of its own (a guidance sweep) to that argument's name; giving
         them here is an error naming it. A ``None`` value leaves the module's value (except for an option whose
         values include ``None``, such as ``clip_x1``)."""
-        from gf.sampling.base import COMMON_FIELDS
-        from gf.sampling.spec import SampleSpec
+        from gf.sampling.base import COMMON_FIELDS, all_options
+        from gf.sampling.spec import SampleSpec, check_fields
 
         who = type(self).__name__
         if sampling is None:
@@ -127,8 +127,7 @@ class PeriodicEval(Callback):
             raise ValueError(f"{who} sampling must be a mapping of gf.sampling.SampleSpec fields (solver: euler, "
                              f"steps: 10, ...), got {type(sampling).__name__}")
         sampling = dict(sampling)
-        declared = SampleSpec.declared_options()
-        fields = (*COMMON_FIELDS, *declared)
+        fields = (*COMMON_FIELDS, *all_options())
         unknown = sorted(set(sampling) - set(fields), key=str)
         if unknown:
             raise ValueError(f"{who} sampling: no gf.sampling.SampleSpec field {', '.join(map(repr, unknown))}; "
@@ -136,13 +135,7 @@ class PeriodicEval(Callback):
         for name, arg in (own or {}).items():
             if name in sampling:
                 raise ValueError(f"{who} sampling.{name}: {who} sets it with its own {arg!r} argument; give it there")
-        given = {k: v for k, v in sampling.items() if v is not None or (k in declared and declared[k].nullable)}
-        solver = given.get("solver", "euler")
-        for name in sorted(given, key=lambda k: k != "solver"):  # each field on its own, so the error names it
-            try:
-                SampleSpec(**({"solver": solver} if name != "solver" else {}), **{name: given[name]})
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"{who} sampling.{name}: {e}") from None
+        given = check_fields(sampling, f"{who}")
         try:
             SampleSpec(**given)
         except (TypeError, ValueError) as e:
@@ -152,9 +145,9 @@ class PeriodicEval(Callback):
     def sample_spec(self, module, **changes: Any):
         """The :class:`gf.sampling.SampleSpec` of this callback's samples from ``module``: its default spec with
         ``self.sampling`` (:meth:`check_sampling`), then ``changes``, over it."""
-        from gf.sampling.spec import SampleSpec
+        from gf.sampling.base import all_options
 
-        declared = SampleSpec.declared_options()
+        declared = all_options()
         values = {**getattr(self, "sampling", {}), **changes}
         nulls = {k: None for k, v in values.items() if v is None and k in declared and declared[k].nullable}
         spec = module.resolve_spec(None, **values)  # None values: the module's

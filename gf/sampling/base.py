@@ -215,8 +215,10 @@ def register_sampler(cls: type[Sampler]) -> type[Sampler]:
     for n in (cls.name, *cls.aliases):
         if n in _SAMPLERS and _SAMPLERS[n] is not cls:
             raise ValueError(f"a sampler named {n!r} is already registered ({_SAMPLERS[n].__qualname__})")
+    global _ALL_OPTIONS
     for n in (cls.name, *cls.aliases):
         _SAMPLERS[n] = cls
+    _ALL_OPTIONS = None
     if cls.name not in _PRIMARY:
         _PRIMARY.append(cls.name)
     return cls
@@ -224,9 +226,11 @@ def register_sampler(cls: type[Sampler]) -> type[Sampler]:
 
 def unregister_sampler(name: str) -> None:
     """Remove a sampler and its aliases (tests that register a toy sampler)."""
+    global _ALL_OPTIONS
     cls = _SAMPLERS.get(name)
     for n in [k for k, v in _SAMPLERS.items() if v is cls]:
         del _SAMPLERS[n]
+    _ALL_OPTIONS = None
     if name in _PRIMARY:
         _PRIMARY.remove(name)
 
@@ -249,13 +253,20 @@ def get_sampler(name: str) -> type[Sampler]:
         raise ValueError(f"unknown solver {name!r}; known solvers: {', '.join(_SAMPLERS)}") from None
 
 
+_ALL_OPTIONS: dict[str, Option] | None = None  # all_options() until the registry changes
+
+
 def all_options() -> dict[str, Option]:
-    """``name -> Option`` of every registered sampler's options, in declaration order."""
-    seen: dict[str, Option] = {}
-    for cls in _SAMPLERS.values():
-        for name, opt in _options_of(cls.Options).items():
-            seen.setdefault(name, opt)
-    return dict(sorted(seen.items(), key=lambda kv: kv[1].order))
+    """``name -> Option`` of every registered sampler's options, in declaration order (a copy; computed once per
+    change of the registry, since specs ask for it on every construction)."""
+    global _ALL_OPTIONS
+    if _ALL_OPTIONS is None:
+        seen: dict[str, Option] = {}
+        for cls in _SAMPLERS.values():
+            for name, opt in _options_of(cls.Options).items():
+                seen.setdefault(name, opt)
+        _ALL_OPTIONS = dict(sorted(seen.items(), key=lambda kv: kv[1].order))
+    return dict(_ALL_OPTIONS)
 
 
 def option_of(name: str) -> Option:

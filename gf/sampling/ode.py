@@ -138,7 +138,7 @@ class FixedStepSolver(Sampler):
 
     def sample(self, problem: SamplingProblem) -> "ODESolution":
         grid = problem.time_grid(self.options.time_grid)
-        return odeint(problem.velocity, problem.x0, method=self.name, steps=None if grid is not None else problem.steps,
+        return odeint(problem.velocity, problem.x0, method=self, steps=None if grid is not None else problem.steps,
                       t_grid=grid, known=problem.known, return_trajectory=problem.return_trajectory)
 
 
@@ -324,7 +324,7 @@ def _time_grid(x0: Tensor, method: str, steps: int | None, t_grid: Tensor | Sequ
 def odeint(
     velocity_fn: VelocityFn,
     x0: Tensor,
-    method: str = "euler",
+    method: "str | FixedStepSolver" = "euler",
     steps: int | None = None,
     t_grid: Tensor | Sequence[float] | None = None,
     known: Known | tuple[Tensor, Tensor] | None = None,
@@ -338,7 +338,8 @@ def odeint(
     times (default ``[0, 1]``) and ``steps`` must be ``None``. ``known`` is a :class:`Known` or a
     ``(mask, values)`` pair, moved to ``x0``'s device and dtype. Returns an :class:`ODESolution` with the exact NFE.
     """
-    check_method(method)
+    solver = method if isinstance(method, FixedStepSolver) else None  # a sampler's own call: no second lookup
+    method = solver.name if solver is not None else check_method(method)
     if method in ADAPTIVE_METHODS and steps is not None:
         raise ValueError(f"adaptive method {method!r} chooses its own steps; pass steps=None (use atol/rtol)")
     grid = _time_grid(x0, method, steps, t_grid)
@@ -346,8 +347,8 @@ def odeint(
     field = _CountingField(velocity_fn, known)
     x = known.apply(x0) if known is not None else x0
 
-    if method in FIXED_STEP_SOLVERS:
-        solver = FIXED_STEP_SOLVERS[method]
+    if solver is not None or method in FIXED_STEP_SOLVERS:
+        solver = solver if solver is not None else FIXED_STEP_SOLVERS[method]
         states = [x] if return_trajectory else None
         hs = grid[1:] - grid[:-1]  # the step sizes at once: no subtraction (a kernel on a GPU) per step
         if known is not None:

@@ -22,14 +22,15 @@ from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 from gf.guidance.schedules import guidance_label, parse_guidance
 from gf.precision import check_precision
 from gf.sampling.base import COMMON_FIELDS, all_options, get_sampler, reads, sampler_names
 from gf.sampling.ode import check_steps
 
-__all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "stages_of", "check_solver", "COMMON_FIELDS"]
+__all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "stages_of", "check_solver", "check_fields",
+           "COMMON_FIELDS"]
 
 _DEFAULTS = {"solver": "euler", "steps": 10, "guidance": 1.0, "seed": 0, "precision": "32", "noise_std": 1.0}
 
@@ -82,11 +83,6 @@ class SampleSpec:
         for name, opt in declared.items():
             values[name] = opt.validate(name, options.get(name, opt.default))
         object.__setattr__(self, "_values", values)
-
-    @staticmethod
-    def declared_options() -> dict:
-        """``name -> Option`` of every registered sampler option (:func:`gf.sampling.base.all_options`)."""
-        return all_options()
 
     # --- immutable record --------------------------------------------------------------------------------------
     def __getattr__(self, name: str) -> Any:
@@ -216,6 +212,25 @@ class SampleSpec:
             if short is not None and value is not None:
                 parts.append(f"{short}={value:g}" if isinstance(value, float) else f"{short}={value}")
         return " ".join(parts)
+
+
+def check_fields(values: Mapping[str, Any], who: str, solver: str = "euler") -> dict[str, Any]:
+    """``values`` (SampleSpec fields a config or a caller gives: a module's ``sampling``, a callback's) checked one
+    field at a time, so the error names the one at fault (``"GuidedFlowModule sampling.steps: ..."``; an unknown
+    field: ``"... sampling: SampleSpec has no field(s) [...]"``). A ``None`` is left out (the caller's default holds:
+    a YAML ``ddim_eps: null``) except for an option that takes ``None`` (``clip_x1``: no clipping). ``solver``
+    (or ``values["solver"]``) is the sampler the other fields are checked with. Returns the fields kept."""
+    declared = all_options()
+    given = {k: v for k, v in dict(values).items() if v is not None or (k in declared and declared[k].nullable)}
+    solver = given.get("solver", solver)
+    for name in sorted(given, key=lambda k: k != "solver"):
+        try:
+            SampleSpec(**({"solver": solver} if name != "solver" else {}), **{name: given[name]})
+        except TypeError as e:
+            raise ValueError(f"{who} sampling: {e}") from None
+        except ValueError as e:
+            raise ValueError(f"{who} sampling.{name}: {e}") from None
+    return given
 
 
 def _rebuild(values: dict[str, Any]) -> SampleSpec:
