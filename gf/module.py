@@ -47,7 +47,8 @@ from torch import Tensor, nn
 from gf.checkpoint import (check_state_dict, datamodule_class_path, datamodule_state, import_class, read_checkpoint,
                            resolve_checkpoint, trusted)
 from gf.sampling.spec import SampleSpec, check_fields
-from gf.guidance import batch_size_of, call_net, guided_velocity, sample_null_mask
+from gf.guidance import (Autoguided, batch_size_of, call_net, check_guide, counting_forwards, guided_velocity,
+                         registered_guide, sample_null_mask)
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
 from gf.precision import check_precision, resolve_sample_precision, sampling_autocast
@@ -284,6 +285,7 @@ class GuidedFlowModule(LightningModule):
         self.lr_scheduler_factory = _detached_factory(lr_scheduler)
         self.data_shape = tuple(data_shape) if data_shape is not None else None
         self.last_nfe: int | None = None
+        self.last_forwards: int | None = None  # network forward passes of the last sample() call
         self.nonfinite = nonfinite
         self.nonfinite_skipped = 0  # batches skipped for a non-finite loss (nonfinite="skip"), checkpointed
         self.rng_seed: int | None = None  # base of the per-step seeds (on_train_batch_start), checkpointed
@@ -659,8 +661,23 @@ class GuidedFlowModule(LightningModule):
         return spec
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
-        """The guided velocity ``(1 - w) u(x) + w u(x | y)`` (one batched forward)."""
+        """The guided velocity ``(1 - w) u(x) + w u(x | y)`` (one batched forward); with an
+        :class:`gf.guidance.Autoguided` ``guidance`` (:meth:`guidance_of` a spec with a ``guide``),
+        ``(1 - w) u_guide(x | y) + w u(x | y)``."""
         return guided_velocity(self.net, t, x, cond, guidance)
+
+    def guidance_of(self, spec: SampleSpec) -> Any:
+        """What :meth:`velocity` takes as ``guidance`` for ``spec``: its weight or schedule, or with ``spec.guide``
+        the weight and the registered guide's network (:mod:`gf.guidance.auto`; the guide is checked against this
+        model once per guide)."""
+        if spec.guide is None:
+            return spec.guidance
+        guide = registered_guide(spec.guide)
+        checked = self.__dict__.setdefault("_guides_checked", set())
+        if spec.guide not in checked:
+            check_guide(self, guide, f"guide {spec.guide[:12]}")
+            checked.add(spec.guide)
+        return Autoguided(spec.guidance, guide.net)
 
     def denoiser(self, cond: Any, spec: SampleSpec):
         """``(t, x) -> Denoised(x1_hat, eps_hat)`` from the guided velocity (Lemma 1, exact on Gaussian paths), with
@@ -743,7 +760,8 @@ class GuidedFlowModule(LightningModule):
         ``spec`` (a :class:`gf.sampling.SampleSpec`; default :meth:`default_spec`) gives the solver, steps,
         guidance, precision, starting-noise std and the path samplers' options; ``guidance``, ``steps``,
         ``solver``, ``noise_std``, ``precision``, ``atol`` and ``rtol`` given here replace its fields for this call.
-        Nothing is stored on the module but ``last_nfe``.
+        Nothing is stored on the module but ``last_nfe`` and ``last_forwards`` (the network forward passes:
+        :func:`gf.guidance.counting_forwards`; CFG's batched ``2B`` pass counts one, autoguidance's two nets two).
 
         ``guidance`` is a weight, a per-sample ``(B,)`` tensor, a :class:`gf.guidance.schedules.GuidanceSchedule` or a
         spec string such as ``"interval:2.0:0.2:0.8"`` (:func:`gf.guidance.schedules.parse_guidance`).
@@ -767,24 +785,24 @@ class GuidedFlowModule(LightningModule):
         with torch.inference_mode():
             if x0 is None:
                 x0 = self._noise(cond, num_samples, shape, spec.noise_std, generator)
-            with sampling_autocast(spec.precision, x0.device):
+            with sampling_autocast(spec.precision, x0.device), counting_forwards() as forwards:
                 sol = self._integrate(x0, cond, spec, generator=generator, t_grid=t_grid, known=known,
                                       return_trajectory=return_trajectory)
-        sol = ODESolution(*(_out_of_inference(v) for v in (sol.x, sol.nfe, sol.t, sol.trajectory)))
-        self.last_nfe = sol.nfe
+        sol = ODESolution(*(_out_of_inference(v) for v in (sol.x, sol.nfe, sol.t, sol.trajectory)), forwards[0])
+        self.last_nfe, self.last_forwards = sol.nfe, forwards[0]
         return sol if return_solution else sol.x
 
     def _integrate(self, x0: Tensor, cond: Any, spec: SampleSpec, *, generator: torch.Generator | None,
                    t_grid=None, known=None, return_trajectory: bool = False) -> ODESolution:
         """Solve with ``spec``'s sampler (:mod:`gf.sampling.base`): the guided field, and for path samplers the
         denoiser with the spec's clipping, on :meth:`time_grid`."""
-        guidance = spec.guidance
+        guidance = self.guidance_of(spec)
         problem = SamplingProblem(
             x0=x0, velocity=lambda t, x: self.velocity(t, x, cond, guidance), steps=spec.steps,
             grid=lambda name: self.time_grid(spec if name == spec.time_grid else spec.replace(time_grid=name), x0,
                                              t_grid),
             denoiser=lambda options: self.denoiser(cond, _DenoiserOptions(
-                spec.guidance, getattr(options, "clip_x1", None), getattr(options, "ddim_eps", "from_x1"))),
+                guidance, getattr(options, "clip_x1", None), getattr(options, "ddim_eps", "from_x1"))),
             scheduler=self.scheduler, known=known,
             generator=generator, return_trajectory=return_trajectory)
         return spec.sampler().sample(problem)

@@ -50,6 +50,7 @@ def tiny_config(method: str, data: str, run: str, tmp_path) -> str:
     cfg["data"]["init_args"].update(path=data, horizon=8, batch_size=16)
     if method == "diffusion":
         cfg["model"]["init_args"]["scheduler"]["init_args"]["num_timesteps"] = 20
+        cfg["model"]["init_args"]["sampling"]["steps"] = 20
     out = tmp_path / f"{method}.yaml"
     out.write_text(yaml.safe_dump(cfg))
     return str(out)
@@ -63,7 +64,8 @@ def data(tmp_path_factory):
 @pytest.mark.parametrize("method", ["flow", "diffusion"])
 def test_fit_then_evaluate(method, data, tmp_path):
     run = tmp_path / "run"
-    gf("fit", "-c", tiny_config(method, data, str(run), tmp_path), cwd=tmp_path)
+    config = tiny_config(method, data, str(run), tmp_path)
+    gf("fit", "-c", config, cwd=tmp_path)
     assert (run / "checkpoints" / "last.ckpt").exists()
     events = list((run / "logs").rglob("events.out.tfevents*"))
     assert events  # TensorBoard; the rollout callback's scalar is checked below
@@ -104,6 +106,15 @@ def test_fit_then_evaluate(method, data, tmp_path):
            "--guidance", 2, "--solver", "ancestral", "--time-grid", "snr-cosine:200", "--out", grid_out, "--no-progress", cwd=tmp_path)
         (grid_row,) = json.loads((tmp_path / "grid.json").read_text())
         assert grid_row["time_grid"] == "snr-cosine:200" and grid_row["nfe_per_plan"] == 2
+    # no sampler or planning flags: one cell, planned as the checkpoint's config says (its sampling and planning)
+    cfg = yaml.safe_load(open(config).read())["model"]["init_args"]
+    gf("evaluate", "--task", "rl", "--ckpt", run, "--episodes", 1, "--max-episode-steps", 5, "--out", tmp_path / "own",
+       "--no-progress", cwd=tmp_path)
+    (own,) = json.loads((tmp_path / "own.json").read_text())
+    for key, value in cfg["sampling"].items():
+        assert own[key] == pytest.approx(value) if isinstance(value, float) else own[key] == value, key
+    assert own["replan_every"] == cfg.get("planning", {}).get("replan_every", 1)
+    assert own["rtg"] == cfg.get("planning", {}).get("rtg", 0.8)
     # --resume skips every cell already written
     gf(*args, "--resume", cwd=tmp_path)
     assert len(json.loads((tmp_path / "eval.json").read_text())) == len(rows)

@@ -285,3 +285,19 @@ def test_clipping_x1_bounds_diffusion_plans():
     loose = Planner(m, PlanSettings(spec), num_envs=2).plan(s)
     tight = Planner(m, PlanSettings(spec.replace(clip_x1=5.0)), num_envs=2).plan(s)
     assert float(loose.abs().max()) > 50 and float(tight.abs().max()) <= 5.0 + 1e-4
+
+
+def test_planning_defaults_and_their_errors():
+    from tasks.rl.module import PLANNING_DEFAULTS, check_planning
+
+    assert tiny().planning == PLANNING_DEFAULTS == {"rtg": 0.8, "replan_every": 1, "warm_start": None}
+    assert tiny(planning={"replan_every": 4}).planning == {"rtg": 0.8, "replan_every": 4, "warm_start": None}
+    assert tiny("diffusion", planning={"rtg": 0.5, "warm_start": 0.5}).planning["warm_start"] == 0.5
+    with pytest.raises(ValueError, match=r"FlowPlanner planning.replan_every: an integer >= 1, got 0"):
+        tiny(planning={"replan_every": 0})
+    with pytest.raises(ValueError, match=r"FlowPlanner planning.horizon: unknown key; known keys: rtg, replan_every"):
+        tiny(planning={"horizon": 4})
+    with pytest.raises(ValueError, match=r"X planning.warm_start: a flow time in \(0, 1\)"):
+        check_planning({"warm_start": 1.5}, "X")
+    with pytest.raises(TypeError, match="X planning must be a mapping"):
+        check_planning([4], "X")

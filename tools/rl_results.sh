@@ -46,14 +46,14 @@ case "${1:-guidance}" in
     ;;
   guidance)
     for ds in medium medium_replay; do
-      $GF evaluate --task rl --ckpt "$(run hopper_${ds}_flow)" --episodes "$EP" --rtg 0.8 \
+      $GF evaluate --task rl --replan-every 1 --ckpt "$(run hopper_${ds}_flow)" --episodes "$EP" --rtg 0.8 \
         --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler --noise-std 1.0 \
         --out results/rl/hopper_${ds}_guidance$SUF --resume
     done
     # the setting that the target-return / noise sweep (rtgnoise) found best: in-distribution target, nu = 0.1
-    $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5 --guidance 1.0,1.5,2.0,2.5,3.0 \
+    $GF evaluate --task rl --replan-every 1 --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5 --guidance 1.0,1.5,2.0,2.5,3.0 \
       --steps 10 --solver euler --noise-std 0.1 --out results/rl/hopper_medium_guidance_nu01$SUF --resume
-    $GF evaluate --task rl --ckpt "$(run hopper_medium_replay_flow)" --episodes "$EP" --rtg 0.5 --guidance 1.0,2.0 \
+    $GF evaluate --task rl --replan-every 1 --ckpt "$(run hopper_medium_replay_flow)" --episodes "$EP" --rtg 0.5 --guidance 1.0,2.0 \
       --steps 10 --solver euler --noise-std 0.1 --out results/rl/hopper_medium_replay_guidance_nu01$SUF --resume
     ;;
   steps)
@@ -95,7 +95,7 @@ case "${1:-guidance}" in
       --returns results/rl/hopper_medium_steps_flow$SUF.json results/rl/hopper_medium_steps_diffusion$SUF.json
     ;;
   rtgnoise)
-    $GF evaluate --task rl --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5,0.9 --guidance 1.0,2.0 \
+    $GF evaluate --task rl --replan-every 1 --ckpt "$(run hopper_medium_flow)" --episodes "$EP" --rtg 0.5,0.9 --guidance 1.0,2.0 \
       --steps 10 --solver euler --noise-std 0.1,1.0 --out results/rl/hopper_medium_rtg_noise$SUF --resume
     ;;
   seeds)  # hopper-medium flow over training seeds 0,1,2: train the missing seeds, run both guidance settings, aggregate
@@ -103,9 +103,9 @@ case "${1:-guidance}" in
       suf=$([ "$s" = 0 ] && echo "" || echo "_s$s")
       d=runs/d4rl/hopper_medium_flow_cpu$suf
       [ -f "$d/checkpoints/last.ckpt" ] || $GF fit -c configs/d4rl/hopper_medium_flow_cpu.yaml --seed_everything "$s" --trainer.default_root_dir "$d"
-      $GF evaluate --task rl --ckpt "$d" --episodes "$EP" --rtg 0.8 --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler \
+      $GF evaluate --task rl --replan-every 1 --ckpt "$d" --episodes "$EP" --rtg 0.8 --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler \
         --noise-std 1.0 --out results/rl/hopper_medium_guidance$suf --resume
-      $GF evaluate --task rl --ckpt "$d" --episodes "$EP" --rtg 0.5 --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler \
+      $GF evaluate --task rl --replan-every 1 --ckpt "$d" --episodes "$EP" --rtg 0.5 --guidance 1.0,1.5,2.0,2.5,3.0 --steps 10 --solver euler \
         --noise-std 0.1 --out results/rl/hopper_medium_guidance_nu01$suf --resume
     done
     $PY tools/rl_seed_table.py results/rl/hopper_medium_guidance results/rl/hopper_medium_guidance_nu01 --seeds ${SEEDS:-0 1 2} \

@@ -78,6 +78,11 @@ def add_sampler_arguments(parser: argparse.ArgumentParser, guidance_default: Seq
                                  "rounded down (and said so) when it does not divide")
     parser.add_argument("--noise-std", type=float_list, default=None,
                         help="comma-separated std nu of the starting noise N(0, nu^2 I) (default 1)")
+    parser.add_argument("--guide-ckpt", default=None, metavar="PATH",
+                        help="autoguidance: guide with this checkpoint (an earlier step, a smaller net, a shorter EMA "
+                             "of the same model) instead of the null condition, (1 - w) u_guide(x|y) + w u(x|y) "
+                             "(gf.guidance.auto); it must share the model's class, output, path, data shape and "
+                             "condition; rows are keyed on its weights hash")
     for name, opt in all_options().items():
         default = "none" if opt.default is None else opt.default
         parser.add_argument(_flag(name), dest=name, type=_option_parser(name, opt), default=None,
@@ -200,6 +205,10 @@ def sampling_specs(args: argparse.Namespace, module, announce: bool = True, chec
     that no chosen solver reads, and ``--steps`` with ``--nfe``.
     """
     base = module.default_spec().replace(seed=args.seed)
+    if getattr(args, "guide_ckpt", None):
+        from gf.evaluation.guides import load_guide
+
+        base = base.replace(guide=load_guide(args.guide_ckpt, module))
     if getattr(args, "precision", None) is not None:
         base = base.replace(precision=args.precision)
     given = _given(args)

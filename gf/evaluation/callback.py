@@ -52,15 +52,27 @@ class PeriodicEval(Callback):
         weights: ``"ema"`` or ``"raw"``.
         at_end: also evaluate when training ends (once, even if the last step was just evaluated; the result of
             that step is passed again as ``tag="final"`` so subclasses may reuse it).
+        guide: autoguidance (:mod:`gf.guidance.auto`): a checkpoint of a weaker version of the model (an earlier run,
+            a smaller net) to guide with instead of the null condition; checked against the model and loaded at the
+            first evaluation (:func:`gf.evaluation.guides.load_guide`). ``None``: classifier-free guidance.
     """
 
-    def __init__(self, every_n_steps: int = 1000, weights: str = "ema", at_end: bool = False) -> None:
+    def __init__(self, every_n_steps: int = 1000, weights: str = "ema", at_end: bool = False,
+                 guide: str | None = None) -> None:
         super().__init__()
         if isinstance(every_n_steps, bool) or not isinstance(every_n_steps, int) or every_n_steps < 0:
             raise ValueError(f"{type(self).__name__}: every_n_steps must be an integer >= 0, got {every_n_steps!r}")
         if weights not in WEIGHTS:
             raise ValueError(f"{type(self).__name__}: weights must be 'ema' or 'raw', got {weights!r}")
         self.every_n_steps, self.weights, self.at_end = int(every_n_steps), weights, bool(at_end)
+        if guide is not None:
+            from gf.checkpoint import resolve_checkpoint
+
+            try:
+                resolve_checkpoint(guide)
+            except FileNotFoundError as e:
+                raise FileNotFoundError(f"{type(self).__name__} guide: {e}") from None
+        self.guide = guide
         self._last_step = -1
 
     # --- what subclasses implement --------------------------------------------------------------------------------
@@ -149,6 +161,10 @@ class PeriodicEval(Callback):
 
         declared = all_options()
         values = {**getattr(self, "sampling", {}), **changes}
+        if getattr(self, "guide", None) is not None and "guide" not in changes:
+            from gf.evaluation.guides import load_guide
+
+            values["guide"] = load_guide(self.guide, module, option=f"{type(self).__name__} guide")
         nulls = {k: None for k, v in values.items() if v is None and k in declared and declared[k].nullable}
         spec = module.resolve_spec(None, **values)  # None values: the module's
         return spec.replace(**nulls) if nulls else spec

@@ -112,7 +112,9 @@ class SweepResult:
 
     ``nfe[i]`` is the NFE of weight ``i`` per sample: exact for fixed-step solvers; for adaptive ones, whose
     batches can take different numbers of steps, the sample-weighted mean, with every batch's count in
-    ``meta["nfe_per_batch"]``. ``meta["spec"]`` holds the spec's fields (of the first weight).
+    ``meta["nfe_per_batch"]``, and its network forward passes in ``meta["forwards_per_batch"]`` (CFG's batched
+    ``2B`` pass counts one, autoguidance's two nets two). ``meta["spec"]`` holds the spec's fields (of the first
+    weight).
     """
 
     samples: Tensor
@@ -199,19 +201,21 @@ def sample_sweep(
     base = module.resolve_spec(spec, steps=steps, solver=solver, seed=seed, noise_std=noise_std, precision=precision)
     specs = [base.replace(guidance=parse_guidance(w)) for w in guidance]
     n = cond.shape[0] if cond is not None else num_samples
-    local = [(b, [s.x.cpu() for s in sols], [s.nfe for s in sols])
+    local = [(b, [s.x.cpu() for s in sols], [s.nfe for s in sols], [s.forwards for s in sols])
              for b, _, sols in sweep_batches(module, specs, cond, num_samples, batch_size, ctx, progress)]
     batches = gather_ordered(local, len(range(0, n, batch_size)), ctx)
     if batches is None:
         return None
-    out, nfes, per_batch = [], [], []
+    out, nfes, per_batch, forwards = [], [], [], []
     for k in range(len(specs)):
-        out.append(torch.cat([xs[k] for _, xs, _ in batches]))
-        counts = [(nfe[k], xs[k].shape[0]) for _, xs, nfe in batches]
+        out.append(torch.cat([xs[k] for _, xs, _, _ in batches]))
+        counts = [(nfe[k], xs[k].shape[0]) for _, xs, nfe, _ in batches]
         per_batch.append([c for c, _ in counts])
         nfes.append(counts[0][0] if len({c for c, _ in counts}) == 1 else sum(c * m for c, m in counts) / n)
+        forwards.append([fw[k] for _, _, _, fw in batches])
     meta = {"steps": base.steps, "solver": base.solver, "seed": base.seed, "noise_std": base.noise_std,
-            "precision": base.precision, "nfe_per_batch": per_batch, "spec": base.fields()}
+            "precision": base.precision, "nfe_per_batch": per_batch, "forwards_per_batch": forwards,
+            "spec": base.fields()}
     return SweepResult(samples=torch.stack(out), guidance=[guidance_label(s.guidance) for s in specs], cond=cond,
                        nfe=nfes, meta=meta)
 

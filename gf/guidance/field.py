@@ -48,6 +48,7 @@ from typing import Any, Callable, Iterator
 import torch
 from torch import Tensor, nn
 
+from gf.guidance.auto import Autoguided, autoguided_velocity
 from gf.guidance.schedules import GuidanceSchedule, weight_at
 
 __all__ = [
@@ -66,7 +67,29 @@ __all__ = [
     "to_diffusers_scale",
     "from_meta_cfg_scale",
     "to_meta_cfg_scale",
+    "counting_forwards",
 ]
+
+# the open counters of :func:`counting_forwards` (a list each: one int, the network forward passes so far)
+_FORWARD_COUNTERS: list[list[int]] = []
+
+
+@contextlib.contextmanager
+def counting_forwards() -> Iterator[list[int]]:
+    """Count the network forward passes of the guided fields evaluated in the block: ``with counting_forwards() as
+    n: ...; n[0]``. A batched CFG evaluation (one ``2B`` pass) counts 1, two ``B`` passes 2, a lone conditional or
+    null pass 1, autoguidance's model and guide 2 (:mod:`gf.guidance.auto`). Blocks nest; each counts its own."""
+    counter = [0]
+    _FORWARD_COUNTERS.append(counter)
+    try:
+        yield counter
+    finally:
+        _FORWARD_COUNTERS.remove(counter)
+
+
+def _count_forwards(n: int) -> None:
+    for counter in _FORWARD_COUNTERS:
+        counter[0] += n
 
 
 def sample_null_mask(
@@ -302,6 +325,7 @@ def _null_mask(b: int, device: torch.device) -> Tensor:
 
 def _two_pass(net: Callable[..., Tensor], t: Tensor, x: Tensor, cond: Any, w: Tensor | float) -> Tensor:
     """The guided field from a conditional and a null forward of ``B`` samples each."""
+    _count_forwards(2)
     if accepts_null_mask(net):  # the null pass keeps the condition's structure (e.g. padding masks)
         u_null = net(t, x, cond, null_mask=torch.ones(x.shape[0], dtype=torch.bool, device=x.device))
     else:
@@ -320,16 +344,24 @@ def guided_velocity(
     conditional field is evaluated, with ``w = 0`` (or ``cond=None``) only the null one; otherwise both, from a
     single forward pass on ``2B`` stacked samples (``batched=True``), from two passes of ``B`` (``False``), or as
     :func:`choose_batched` decides (``"auto"``; ``None``: the process default, see the module docstring).
+
+    ``guidance`` an :class:`gf.guidance.auto.Autoguided` (a weight and a guide net) gives autoguidance instead,
+    ``(1 - w) guide(x | y) + w u(x | y)`` (:func:`gf.guidance.auto.autoguided_velocity`).
     """
+    if isinstance(guidance, Autoguided):
+        return autoguided_velocity(net, guidance.guide, t, x, cond, guidance.weight)
     guidance = weight_at(guidance, t)
     scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
     if cond is None or (scalar_w and float(guidance) == 0.0):
+        _count_forwards(1)
         return net(t, x, None)
     if scalar_w and float(guidance) == 1.0:
+        _count_forwards(1)
         return net(t, x, cond)
     b = x.shape[0]
     w = _as_weight(guidance, x)
     if not accepts_null_mask(net):  # a plain net(t, x, cond): two passes, still one evaluation of the field
+        _count_forwards(2)
         u_null = net(t, x, None)
         return u_null + w * (net(t, x, cond) - u_null)
     use_batched, cache, key = _use_batched(net, x, batched)
@@ -342,6 +374,7 @@ def _batched_guided(net, t, x: Tensor, cond2: Any, null_mask: Tensor, w: Tensor,
     """One ``2B`` forward (``cond2``: the condition stacked twice, ``null_mask``: the null half) mixed with ``w``;
     records the forward's FLOPs per sample in ``cache[key]`` when a cache is given (the ``batched="auto"`` rule)."""
     b = x.shape[0]
+    _count_forwards(1)
     t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
     if t.ndim == 1 and t.numel() == 1 and b != 1:
         t = t.reshape(())
@@ -374,11 +407,15 @@ class GuidedField:
 
     def __call__(self, t: Tensor, x: Tensor) -> Tensor:
         net, cond = self.net, self.cond
+        if isinstance(self.guidance, Autoguided):
+            return autoguided_velocity(net, self.guidance.guide, t, x, cond, self.guidance.weight)
         guidance = weight_at(self.guidance, t)
         scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
         if cond is None or (scalar_w and float(guidance) == 0.0):
+            _count_forwards(1)
             return net(t, x, None)
         if scalar_w and float(guidance) == 1.0:
+            _count_forwards(1)
             return net(t, x, cond)
         if not accepts_null_mask(net):
             return guided_velocity(net, t, x, cond, guidance, self.batched)

@@ -37,7 +37,7 @@ __all__ = ["Option", "option", "SamplerOptions", "NoOptions", "SamplingProblem",
            "spec_field_names", "row_value", "options_markdown", "COMMON_FIELDS"]
 
 #: the fields every spec has, whatever the sampler (the row fields before the sampler's options)
-COMMON_FIELDS = ("solver", "steps", "guidance", "seed", "precision", "noise_std")
+COMMON_FIELDS = ("solver", "steps", "guidance", "seed", "precision", "noise_std", "guide")
 
 _order = itertools.count()
 

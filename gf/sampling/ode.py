@@ -107,6 +107,8 @@ class ODESolution:
     """Result of :func:`odeint`: the final state ``x``, the exact ``nfe`` used, and optionally the trajectory.
 
     ``trajectory`` (when requested) has shape ``(len(t), *x.shape)`` with the states at the times ``t``.
+    ``forwards``: the network forward passes behind the ``nfe`` evaluations when a module sampled
+    (:func:`gf.guidance.counting_forwards`: CFG's batched ``2B`` pass counts one, autoguidance's two nets two).
     Unpacks as ``x1, nfe = odeint(...)``.
     """
 
@@ -114,6 +116,7 @@ class ODESolution:
     nfe: int
     t: Tensor | None = None
     trajectory: Tensor | None = None
+    forwards: int | None = None
 
     def __iter__(self):
         return iter((self.x, self.nfe))

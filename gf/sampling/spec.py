@@ -21,6 +21,7 @@ fields.
 from __future__ import annotations
 
 import numbers
+import re
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -32,7 +33,9 @@ from gf.sampling.ode import check_steps
 __all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "stages_of", "check_solver", "check_fields",
            "COMMON_FIELDS"]
 
-_DEFAULTS = {"solver": "euler", "steps": 10, "guidance": 1.0, "seed": 0, "precision": "32", "noise_std": 1.0}
+_DEFAULTS = {"solver": "euler", "steps": 10, "guidance": 1.0, "seed": 0, "precision": "32", "noise_std": 1.0,
+             "guide": None}
+_GUIDE_KEY = re.compile(r"[A-Za-z0-9._-]+")
 
 
 def check_solver(solver: str) -> str:
@@ -51,7 +54,9 @@ class SampleSpec:
 
     ``steps`` is ``None`` for adaptive methods. ``guidance`` is a weight, a schedule spec string such as
     ``"interval:2.0:0.2:0.8"`` or a :class:`gf.guidance.schedules.GuidanceSchedule`
-    (:func:`gf.guidance.schedules.parse_guidance`). Immutable and hashable; :meth:`replace` makes a changed copy.
+    (:func:`gf.guidance.schedules.parse_guidance`). ``guide`` is ``None`` for classifier-free guidance, or the key of
+    a registered guide (its weights hash) for autoguidance, ``(1 - w) u_guide(x | y) + w u(x | y)``
+    (:mod:`gf.guidance.auto`). Immutable and hashable; :meth:`replace` makes a changed copy.
     Two specs are equal when every field is (options the solver does not read included); :meth:`fields` -- what
     rows and keys hold -- leaves those out, so specs that differ only there have the same key.
     """
@@ -59,7 +64,7 @@ class SampleSpec:
     __slots__ = ("_values",)
 
     def __init__(self, solver: str = "euler", steps: int | None = 10, guidance: Any = 1.0, seed: int = 0,
-                 precision: str = "32", noise_std: float = 1.0, **options: Any) -> None:
+                 precision: str = "32", noise_std: float = 1.0, guide: str | None = None, **options: Any) -> None:
         declared = all_options()
         unknown = sorted(set(options) - set(declared))
         if unknown:
@@ -80,6 +85,10 @@ class SampleSpec:
         if not (nu > 0 and nu != float("inf")):
             raise ValueError(f"noise_std must be a finite number > 0, got {noise_std!r}")
         values["noise_std"] = nu
+        if guide is not None and not (isinstance(guide, str) and _GUIDE_KEY.fullmatch(guide)):
+            raise ValueError(f"guide must be a guide's key (its weights hash: letters, digits, '.', '_', '-') or None, "
+                             f"got {guide!r}")
+        values["guide"] = guide
         for name, opt in declared.items():
             values[name] = opt.validate(name, options.get(name, opt.default))
         object.__setattr__(self, "_values", values)
@@ -156,6 +165,8 @@ class SampleSpec:
         rows at their default (``time_grid`` ``uniform``: rows made before the field existed still match)."""
         out = {"solver": self.solver, "steps": self.steps, "guidance": self.label, "seed": self.seed,
                "precision": self.precision, "noise_std": self.noise_std}
+        if self.guide is not None:  # autoguidance (gf.guidance.auto); CFG rows keep the fields they always had
+            out["guide"] = self.guide
         declared = all_options()
         for name in reads(self.solver):
             value = getattr(self, name)
@@ -200,12 +211,16 @@ class SampleSpec:
         for tag, name in (("nu", "noise_std"), ("p", "precision")):
             if fields[name] != _DEFAULTS[name]:
                 parts.append(part(tag, fields[name]))
+        if self.guide is not None:
+            parts.append(f"guide-{text(self.guide[:12])}")
         return "_".join(parts + [w])
 
     def describe(self) -> str:
         """A short label for progress bars: ``sde 10 steps w=2 T=0.5``."""
         parts = [self.solver] + ([f"{self.steps} steps"] if self.steps is not None else [])
         parts.append(f"w={self.label}")
+        if self.guide is not None:
+            parts.append(f"guide={self.guide[:8]}")
         fields, declared = self.fields(), all_options()
         for name in reads(self.solver):
             short, value = declared[name].short, fields.get(name)

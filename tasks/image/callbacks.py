@@ -45,8 +45,8 @@ class SampleGridCallback(PeriodicEval):
 
     def __init__(self, guidance: Sequence[float | str] = (1.0, 2.0, 3.0), every_n_steps: int = 1000,
                  sampling: dict[str, Any] | None = None, num_classes: int = 10, seed: int = 0, per_class: int = 8,
-                 weights: str = "ema") -> None:
-        super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=True)
+                 weights: str = "ema", guide: str | None = None) -> None:
+        super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=True, guide=guide)
         if per_class < 1:
             raise ValueError(f"SampleGridCallback: per_class must be >= 1, got {per_class}")
         self.per_class = int(per_class)
@@ -102,8 +102,8 @@ class FIDCallback(PeriodicEval):
                  sampling: dict[str, Any] | None = None, seed: int = 0, batch_size: int = 250,
                  ref_split: str = "train", ref_num: int | None = 10000, ref_stats: str | None = None,
                  ref_cache: str | None = None, inception: str | None = None, classifier: str | None = None,
-                 weights: str = "ema", at_end: bool = False) -> None:
-        super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=at_end)
+                 weights: str = "ema", at_end: bool = False, guide: str | None = None) -> None:
+        super().__init__(every_n_steps=every_n_steps, weights=weights, at_end=at_end, guide=guide)
         if num_samples < 2:
             raise ValueError(f"FIDCallback: num_samples must be >= 2, got {num_samples}")
         self.num_samples, self.guidance = int(num_samples), list(guidance)

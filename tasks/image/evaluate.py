@@ -205,16 +205,17 @@ class ImageTask(EvaluationTask):
                     c, t = agreement_counts(judge, x, labels[start:start + x.shape[0]].to(x.device), 200)
                     agree[k][0] += c.cpu()
                     agree[k][1] += t.cpu()
-                nfe_counts[k].append((sol.nfe, x.shape[0]))
+                nfe_counts[k].append((sol.nfe, x.shape[0], sol.forwards or 0))
         parts = self.gather_to_main((moments, agree, nfe_counts))
         if parts is None:
             return None
         rows = []
         for k in range(len(specs)):
             counts = [c for p in parts for c in p[2][k]]
-            n = sum(m for _, m in counts)
-            nfe = counts[0][0] if len({c for c, _ in counts}) == 1 else sum(c * m for c, m in counts) / n
-            row = {"method": self.method, "nfe": nfe}
+            n = sum(m for _, m, _ in counts)
+            nfe = counts[0][0] if len({c for c, _, _ in counts}) == 1 else sum(c * m for c, m, _ in counts) / n
+            # network forward passes over every batch (CFG's batched 2B pass is one; autoguidance's two nets two)
+            row = {"method": self.method, "nfe": nfe, "net_forwards": int(sum(f for _, _, f in counts))}
             for name, ext in extractors.items():
                 merged = FeatureMoments.merged([p[0][k][name] for p in parts])
                 row[name] = frechet_distance(ext, self.refs[name], merged)

@@ -32,8 +32,8 @@ class RolloutEvalCallback(PeriodicEval):
 
     def __init__(self, every_n_steps: int = 5000, episodes: int = 4, rtg: float = 0.8,
                  sampling: dict[str, Any] | None = None, max_episode_steps: int | None = 200, seed: int = 0,
-                 env_id: str | None = None, weights: str = "ema") -> None:
-        super().__init__(every_n_steps=every_n_steps, weights=weights)
+                 env_id: str | None = None, weights: str = "ema", guide: str | None = None) -> None:
+        super().__init__(every_n_steps=every_n_steps, weights=weights, guide=guide)
         if every_n_steps < 1 or episodes < 1:
             raise ValueError("RolloutEvalCallback needs every_n_steps >= 1 and episodes >= 1")
         self.episodes, self.seed, self.env_id, self.max_episode_steps = episodes, seed, env_id, max_episode_steps

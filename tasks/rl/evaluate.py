@@ -36,14 +36,13 @@ from gf.distributed import DistContext, gather_ordered, split_indices
 from gf.evaluation.task import Cell, EvaluationTask
 from gf.parsing import float_list
 from gf.seeds import eval_seed
+from tasks.rl.module import check_planning
 from tasks.rl.planner import PlanSettings, Planner
 from tasks.rl.rollout import episode_seeds, rollout
 
 __all__ = ["RLTask", "evaluate_settings", "episode_chunks", "reference_scores", "summarize"]
 
 V5_NOTE = "gymnasium v5 env; D4RL's reference scores were measured on v2"
-FLOW_GUIDANCE = [1.0, 1.5, 2.0, 2.5]  # the paper's sweeps (sec:rl_experiments)
-DIFFUSION_GUIDANCE = [1.8, 2.0, 2.2, 2.4]
 
 
 def reference_scores(meta: dict, which: str) -> tuple[float, float] | None:
@@ -116,6 +115,7 @@ def evaluate_settings(module, settings: PlanSettings, env_id: str, episodes: int
                                progress=progress if ctx.is_main else False)
         local.append({"returns": res.returns, "lengths": res.lengths, "seconds": res.seconds,
                       "plans": planner.stats.plans, "nfe": list(planner.stats.nfe),
+                      "forwards": list(planner.stats.forwards),
                       "plan_seconds": planner.stats.seconds})
     parts = gather_ordered(local, len(chunks), ctx)
     if parts is None:
@@ -125,10 +125,12 @@ def evaluate_settings(module, settings: PlanSettings, env_id: str, episodes: int
     seconds = float(sum(p["seconds"] for p in parts))  # rollout time summed over chunks (one process's worth)
     plans = int(sum(p["plans"] for p in parts))
     nfe = [v for p in parts for v in p["nfe"]]
+    forwards = [v for p in parts for v in p.get("forwards", [])]
     plan_seconds = float(sum(p["plan_seconds"] for p in parts))
     return {
         "returns": returns, "lengths": lengths, "plans": plans,
         "nfe_per_plan": float(np.mean(nfe)) if nfe else float("nan"),
+        "forwards_per_plan": float(np.mean(forwards)) if forwards else float("nan"),
         "ms_per_plan": 1000.0 * plan_seconds / plans if plans else float("nan"),
         "env_steps_per_s": float(lengths.sum() / seconds) if seconds > 0 else float("nan"), "seconds": seconds,
     }
@@ -143,7 +145,8 @@ def _method(module) -> str:
 class RLTask(EvaluationTask):
     description = ("Roll out a return-conditioned planner (flow or diffusion) in MuJoCo and report the normalized "
                    "return per target return x guidance x sampler setting.")
-    guidance_help = "; default the paper's sweeps: 1,1.5,2,2.5 for flows, 1.8,2,2.2,2.4 for diffusion"
+    guidance_help = ("; default the checkpoint's sampling.guidance (the paper's sweeps: 1,1.5,2,2.5 for flows, "
+                     "1.8,2,2.2,2.4 for diffusion)")
     budgets = "steps"
     starting_noise = "device"  # a plan's starting noise is drawn per chunk of episodes, on the model's device
     columns = ["method", "rtg", "guidance", "solver", "steps", "noise_std", "temperature", "normalized_return_mean",
@@ -158,12 +161,15 @@ class RLTask(EvaluationTask):
                             help="run the episodes in chunks of this many parallel envs (default: all at once); under "
                                  "torchrun the chunks are split across the ranks, and the returns depend on --envs, "
                                  "never on the number of ranks")
-        parser.add_argument("--rtg", type=float_list, default=[0.8],
+        parser.add_argument("--rtg", type=float_list, default=None,
                             help="comma-separated target returns in the dataset's scaled units (return-to-go / reward "
-                                 "scale); default 0.8")
-        parser.add_argument("--replan-every", type=int, default=1, help="plan every k env steps (paper: 1)")
+                                 "scale); default the checkpoint's planning.rtg (0.8 unless its config says)")
+        parser.add_argument("--replan-every", type=int, default=None,
+                            help="plan every k env steps; default the checkpoint's planning.replan_every (the paper's "
+                                 "1 unless its config says; the shipped CPU configs: 4)")
         parser.add_argument("--warm-start", type=float, default=None,
-                            help="flow time t_w in (0, 1): start replans from the previous plan noised to t_w")
+                            help="flow time t_w in (0, 1): start replans from the previous plan noised to t_w "
+                                 "(default the checkpoint's planning.warm_start: none)")
         parser.add_argument("--max-episode-steps", type=int, default=None,
                             help="override the env's time limit (default: the env's, 1000 for MuJoCo locomotion)")
         parser.add_argument("--ref-scores", choices=["d4rl", "minari"], default="d4rl",
@@ -196,23 +202,29 @@ class RLTask(EvaluationTask):
         data_raw = dataset_return(meta)
         self.dataset = {"dataset_normalized_return": (data_raw - refs[0]) / (refs[1] - refs[0]),
                         "dataset_raw_return": data_raw, "ref_min": refs[0], "ref_max": refs[1], "note": V5_NOTE}
-        guidance = args.guidance or (DIFFUSION_GUIDANCE if self.method == "diffusion" else FLOW_GUIDANCE)
-        for rtg, w, base in itertools.product(args.rtg, guidance, self.specs()):
-            spec = base.replace(guidance=w)
+        # what the flags leave open comes from the checkpoint: its sampling spec (guidance included) and planning
+        plan = check_planning(getattr(self.module, "planning", None), type(self.module).__name__)
+        rtgs = args.rtg if args.rtg is not None else [plan["rtg"]]
+        replan = args.replan_every if args.replan_every is not None else plan["replan_every"]
+        warm = args.warm_start if args.warm_start is not None else plan["warm_start"]
+        guidance = args.guidance if args.guidance else [None]
+        for rtg, w, base in itertools.product(rtgs, guidance, self.specs()):
+            spec = base if w is None else base.replace(guidance=w)
             yield Cell([spec], {"env": self.env_id, "episodes": args.episodes, "rtg": rtg,
-                                "replan_every": args.replan_every, "warm_start": args.warm_start,
+                                "replan_every": replan, "warm_start": warm,
                                 "max_episode_steps": args.max_episode_steps, "ref_scores": args.ref_scores,
                                 "envs": self.envs}, label=f"rtg {rtg} {spec.describe()}")
 
     def measure(self, cell: Cell) -> list[dict] | None:
         args, (spec,) = self.args, cell.specs
-        settings = PlanSettings(spec=spec, rtg=cell.fields["rtg"], replan_every=args.replan_every,
-                                warm_start=args.warm_start)
+        settings = PlanSettings(spec=spec, rtg=cell.fields["rtg"], replan_every=cell.fields["replan_every"],
+                                warm_start=cell.fields["warm_start"])
         m = evaluate_settings(self.module, settings, self.env_id, args.episodes, args.seed, args.max_episode_steps,
                               progress=self.bar_label(cell.label), envs=self.envs, dist=self.ctx)
         if m is None:  # not rank 0: its chunks went to rank 0
             return None
         return [{"method": self.method, **summarize(m["returns"], self.refs), "nfe_per_plan": m["nfe_per_plan"],
+                 "forwards_per_plan": m["forwards_per_plan"],
                  "ms_per_plan": m["ms_per_plan"], "plans": m["plans"], "env_steps_per_s": m["env_steps_per_s"],
                  "mean_length": float(np.mean(m["lengths"])), **self.dataset,
                  "raw_returns": [round(float(r), 3) for r in m["returns"]], "lengths": [int(v) for v in m["lengths"]],

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
@@ -34,7 +34,40 @@ from gf.paths import Scheduler
 from gf.sampling.ode import Known
 from tasks.rl.idm import InverseDynamics
 
-__all__ = ["PlannerParts", "FlowPlanner", "DiffusionPlanner", "first_state_known"]
+__all__ = ["PlannerParts", "FlowPlanner", "DiffusionPlanner", "first_state_known", "PLANNING_DEFAULTS",
+           "check_planning"]
+
+#: how ``gf evaluate --task rl`` plans when its flags do not say (the paper's loop: replan every step, target 0.8);
+#: a config's ``model.init_args.planning`` overrides them per checkpoint (the shipped CPU configs replan every 4)
+PLANNING_DEFAULTS: dict[str, Any] = {"rtg": 0.8, "replan_every": 1, "warm_start": None}
+
+
+def check_planning(planning: Any, owner: str) -> dict[str, Any]:
+    """:data:`PLANNING_DEFAULTS` with ``planning`` (a mapping of some of its keys) over them, checked; errors name
+    ``owner``'s ``planning.KEY``."""
+    if planning is None:
+        planning = {}
+    if not isinstance(planning, Mapping):
+        raise TypeError(f"{owner} planning must be a mapping (rtg: 0.8, replan_every: 4), got {type(planning).__name__}")
+    unknown = sorted(set(planning) - set(PLANNING_DEFAULTS))
+    if unknown:
+        raise ValueError(f"{owner} planning.{unknown[0]}: unknown key; known keys: {', '.join(PLANNING_DEFAULTS)}")
+    out = {**PLANNING_DEFAULTS, **planning}
+    try:
+        out["rtg"] = float(out["rtg"])
+        every = out["replan_every"]
+        if isinstance(every, bool) or int(every) != every or int(every) < 1:
+            raise ValueError(f"{owner} planning.replan_every: an integer >= 1, got {every!r}")
+        out["replan_every"] = int(every)
+        if out["warm_start"] is not None:
+            out["warm_start"] = float(out["warm_start"])
+            if not 0.0 < out["warm_start"] < 1.0:
+                raise ValueError(f"{owner} planning.warm_start: a flow time in (0, 1) or null, got {out['warm_start']}")
+    except (TypeError, ValueError) as e:
+        if str(e).startswith(owner):
+            raise
+        raise ValueError(f"{owner} planning: {e}") from None
+    return out
 
 
 def first_state_known(states: Tensor) -> Known:
@@ -48,7 +81,8 @@ class PlannerParts:
     """The inverse dynamics model, the dataset metadata and the joint training step of both planners."""
 
     def _init_planner(self, obs_dim: int, act_dim: int, idm_hidden: int, idm_dropout: float, idm_lr: float,
-                      idm_pairs_per_window: int | None) -> None:
+                      idm_pairs_per_window: int | None, planning: Mapping[str, Any] | None = None) -> None:
+        self.planning = check_planning(planning, type(self).__name__)
         if idm_pairs_per_window is not None and idm_pairs_per_window < 1:
             raise ValueError(f"idm_pairs_per_window must be >= 1 or None (all pairs), got {idm_pairs_per_window}")
         self.idm = InverseDynamics(obs_dim, act_dim, idm_hidden, idm_dropout)
@@ -207,6 +241,8 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
             ``H - 1``, as Decision Diffuser; on a CPU the IDM on all pairs costs twice the planner's step).
         train_time, loss_weighting: the training side (:mod:`gf.training.time_sampling`): ``knots:cosine:200`` with ``v``
             trains the flow on Decision Diffuser's noise levels with DDPM-v's loss weighting.
+        planning: how ``gf evaluate --task rl`` plans with this checkpoint when its flags do not say: ``rtg``,
+            ``replan_every``, ``warm_start`` over :data:`PLANNING_DEFAULTS` (both planners take it).
 
     Its ``sampling`` default: Euler, 10 steps, ``w = 1.5``.
     """
@@ -232,11 +268,12 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         compile: bool | dict[str, Any] = False,
         train_time: str = "uniform",
         loss_weighting: str = "none",
+        planning: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, nonfinite=nonfinite,
                          compile=compile, train_time=train_time, loss_weighting=loss_weighting)
-        self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
+        self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window, planning)
 
 
 class DiffusionPlanner(PlannerParts, DiffusionModule):
@@ -267,8 +304,9 @@ class DiffusionPlanner(PlannerParts, DiffusionModule):
         idm_pairs_per_window: int | None = None,
         nonfinite: str = "error",
         compile: bool | dict[str, Any] = False,
+        planning: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, ode_t_max=ode_t_max,
                          prediction=prediction, nonfinite=nonfinite, compile=compile)
-        self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window)
+        self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window, planning)

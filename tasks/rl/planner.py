@@ -59,10 +59,11 @@ class PlanSettings:
 
 @dataclass
 class PlanStats:
-    """Counters of the planner: plans made, their NFE and wall time."""
+    """Counters of the planner: plans made, their NFE, network forward passes and wall time."""
 
     plans: int = 0
     nfe: list[int] = field(default_factory=list)
+    forwards: list[int] = field(default_factory=list)  # network forward passes per plan
     seconds: float = 0.0
 
     @property
@@ -126,6 +127,7 @@ class Planner:
         self.stats.seconds += time.perf_counter() - t0
         self.stats.plans += 1
         self.stats.nfe.append(int(sol.nfe))
+        self.stats.forwards.append(int(sol.forwards) if sol.forwards is not None else -1)
         return sol.x
 
     @torch.inference_mode()

@@ -53,9 +53,13 @@ def make_envs(env_id: str, num_envs: int, max_episode_steps: int | None = None):
 
 
 def rollout(planner_factory, env_id: str, seeds: list[int], max_episode_steps: int | None = None,
-            progress: bool | str = True) -> tuple[RolloutResult, object]:
+            progress: bool | str = True, observer=None) -> tuple[RolloutResult, object]:
     """Run one episode per reset seed of ``seeds``, in parallel, with the planner ``planner_factory(num_envs,
     action_low, action_high)`` builds.
+
+    ``observer(step, ids, obs, actions, next_obs, rewards, terminated, truncated)``, when given, sees every env step
+    of the live environments ``ids`` (the arrays restricted to them; ``next_obs`` is the step's own final
+    observation, before any autoreset), e.g. :mod:`tasks.rl.falls` recording the episodes.
 
     Returns the :class:`RolloutResult` and the planner (whose ``stats`` hold plan counts, NFE and timings).
     """
@@ -78,7 +82,10 @@ def rollout(planner_factory, env_id: str, seeds: list[int], max_episode_steps: i
             ids = np.flatnonzero(live)
             actions[:] = 0
             actions[ids] = planner.act(obs[ids], ids, step)
+            before = obs[ids]
             obs, reward, terminated, truncated, _ = envs.step(actions)
+            if observer is not None:
+                observer(step, ids, before, actions[ids], obs[ids], reward[ids], terminated[ids], truncated[ids])
             returns[ids] += reward[ids]
             lengths[ids] += 1
             done = (terminated | truncated) & live

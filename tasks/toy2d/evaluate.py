@@ -68,4 +68,6 @@ class Toy2DTask(EvaluationTask):
         res = self.sweep(cell, self.labels)
         if res is None:
             return None
-        return [{"nfe": res.nfe[i], **score(self.mixture, res.samples[i], self.labels)} for i in range(len(cell.specs))]
+        fw = res.meta["forwards_per_batch"]
+        return [{"nfe": res.nfe[i], "net_forwards": sum(fw[i]), **score(self.mixture, res.samples[i], self.labels)}
+                for i in range(len(cell.specs))]

@@ -26,8 +26,8 @@ __all__ = ["WERCallback"]
 
 class WERCallback(PeriodicEval):
     def __init__(self, every_n_steps: int = 1000, num_utterances: int = 8, sampling: dict[str, Any] | None = None,
-                 vocoder: str = "griffinlim", seed: int = 0, weights: str = "ema") -> None:
-        super().__init__(every_n_steps=every_n_steps, weights=weights)
+                 vocoder: str = "griffinlim", seed: int = 0, weights: str = "ema", guide: str | None = None) -> None:
+        super().__init__(every_n_steps=every_n_steps, weights=weights, guide=guide)
         self.num_utterances = int(num_utterances)
         self.sampling, self.vocoder_spec, self.seed = self.check_sampling(sampling), vocoder, seed
         self._judge = None
