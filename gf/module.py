@@ -58,6 +58,7 @@ from gf.sampling.base import SamplingProblem, get_sampler
 from gf.sampling.ode import Known, ODESolution
 from gf.sampling.path import Denoised
 from gf.sampling.time_grids import check_time_grid, parse_time_grid
+from gf.training.objective import TrainingObjective
 from gf.training.time_sampling import loss_weight, parse_time_sampler
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
@@ -234,6 +235,10 @@ class GuidedFlowModule(LightningModule):
             :mod:`gf.training.time_sampling`. A discrete-time scheduler always trains on its own knots.
         loss_weighting: ``"none"`` (the paper's) or ``"v"`` (the velocity error weighted into v-prediction's loss;
             :func:`gf.training.time_sampling.loss_weight`).
+        objective: ``None`` (the CFM loss above) or a :class:`gf.training.objective.TrainingObjective`, e.g.
+            :class:`gf.training.meanflow.MeanFlowObjective` (an average velocity ``u(x, t, r)`` for one-step
+            sampling with ``solver: meanflow``; the net needs ``two_time: true``). It draws its own times from
+            ``train_time``.
     """
 
     #: the sampling of this class when the config says nothing (a subclass changes what it needs)
@@ -254,6 +259,7 @@ class GuidedFlowModule(LightningModule):
         compile: bool | dict[str, Any] = False,
         train_time: str = "uniform",
         loss_weighting: str = "none",
+        objective: TrainingObjective | None = None,
     ) -> None:
         super().__init__()
         if not 0.0 <= p_uncond <= 1.0:
@@ -280,6 +286,19 @@ class GuidedFlowModule(LightningModule):
         except ValueError as e:
             raise ValueError(f"{type(self).__name__} {e}") from None
         self.loss_weighting = loss_weighting
+        if objective is not None:
+            if not isinstance(objective, TrainingObjective):
+                raise TypeError(f"{type(self).__name__} objective must be a gf.training.objective.TrainingObjective "
+                                f"(e.g. gf.training.meanflow.MeanFlowObjective), got {type(objective).__name__}")
+            if loss_weighting != "none":
+                raise ValueError(f"{type(self).__name__} loss_weighting {loss_weighting!r} is a weighting of the CFM "
+                                 f"loss; the objective {type(objective).__name__} has its own (leave it 'none')")
+            objective.check_module(self)
+            given = (sampling.asdict() if isinstance(sampling, SampleSpec) else dict(sampling or {}))
+            if objective.default_solver and given.get("solver") is None:  # its own sampler, one step, unless told
+                self.sampling = self.sampling.replace(solver=objective.default_solver, steps=given.get("steps") or 1)
+                self._fixed_steps = self.sampling.steps
+        self.objective = objective
         self.p_uncond = float(p_uncond)
         self.optimizer_factory = _detached_factory(optimizer)
         self.lr_scheduler_factory = _detached_factory(lr_scheduler)
@@ -334,7 +353,7 @@ class GuidedFlowModule(LightningModule):
             return
         # Made in Python: replace objects by {"class_path", "init_args"} so load_from_checkpoint can rebuild them.
         unresolved = []
-        for key in ("net", "scheduler"):
+        for key in ("net", "scheduler", "objective"):
             value = self._hparams.get(key)
             if value is None or isinstance(value, dict):
                 continue
@@ -404,6 +423,9 @@ class GuidedFlowModule(LightningModule):
         ``discrete = True`` (:class:`gf.paths.DiscreteScheduler`) draws ``t`` from its diffusion steps instead
         of ``U[0, 1]``.
         """
+        if self.objective is not None:
+            return self.objective.loss(self, x1, cond, generator=generator, known=Known.of(known, x1),
+                                       loss_mask=loss_mask)
         b = x1.shape[0]
         if getattr(self.scheduler, "discrete", False):
             t = self.scheduler.train_times(b, device=x1.device, dtype=x1.dtype, generator=generator)
@@ -666,6 +688,17 @@ class GuidedFlowModule(LightningModule):
         ``(1 - w) u_guide(x | y) + w u(x | y)``."""
         return guided_velocity(self.net, t, x, cond, guidance)
 
+    def average_velocity(self, t: Tensor, r: Tensor, x: Tensor, cond: Any, guidance: Any) -> Tensor:
+        """The guided average velocity over ``[t, r]`` of a two-time net (:mod:`gf.training.meanflow`):
+        ``(1 - w) u(x, t, r) + w u(x, t, r | y)``, or with a guide ``(1 - w) u_guide(x, t, r | y) + w u(x, t, r | y)``
+        (``guidance`` as :meth:`velocity` takes it; one evaluation, counted as the velocity's are)."""
+        if not getattr(self.net, "two_time", False):
+            raise ValueError(f"{type(self.net).__name__} takes one time: the meanflow sampler needs a two-time net "
+                             "trained with gf.training.meanflow.MeanFlowObjective (net two_time: true)")
+        if isinstance(guidance, Autoguided):
+            guidance = Autoguided(guidance.weight, _AtEnd(guidance.guide, r))
+        return guided_velocity(_AtEnd(self.net, r), t, x, cond, guidance)
+
     def guidance_of(self, spec: SampleSpec) -> Any:
         """What :meth:`velocity` takes as ``guidance`` for ``spec``: its weight or schedule, or with ``spec.guide``
         the weight and the registered guide's network (:mod:`gf.guidance.auto`; the guide is checked against this
@@ -803,9 +836,29 @@ class GuidedFlowModule(LightningModule):
                                              t_grid),
             denoiser=lambda options: self.denoiser(cond, _DenoiserOptions(
                 guidance, getattr(options, "clip_x1", None), getattr(options, "ddim_eps", "from_x1"))),
+            average_velocity=lambda t, r, x: self.average_velocity(t, r, x, cond, guidance),
             scheduler=self.scheduler, known=known,
             generator=generator, return_trajectory=return_trajectory)
         return spec.sampler().sample(problem)
+
+
+class _AtEnd(nn.Module):
+    """``net`` with its second time fixed at ``r``: ``(t, x, cond, null_mask) -> net(t, x, cond, null_mask, r=r)``,
+    so the guidance code (which calls a one-time net) evaluates a two-time one. A module only so that the guidance
+    code's per-class caches hold one entry; the net is not registered as its child."""
+
+    def __init__(self, net: Any, r: Tensor) -> None:
+        super().__init__()
+        object.__setattr__(self, "_net", net)
+        self._r = r
+
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+        r = torch.as_tensor(self._r, dtype=x.dtype, device=x.device)
+        if r.ndim == 1 and r.shape[0] != x.shape[0]:  # a (B,) r against the stacked 2B batch of batched CFG
+            r = r.repeat(x.shape[0] // r.shape[0])
+        if null_mask is None:
+            return self._net(t, x, cond, r=r)
+        return self._net(t, x, cond, null_mask=null_mask, r=r)
 
 
 @dataclass(frozen=True)

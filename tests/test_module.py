@@ -83,7 +83,7 @@ def test_python_made_module_records_its_parts(tmp_path):
     m = GuidedFlowModule(small_net(), scheduler=VPScheduler(beta_min=0.2, beta_max=10.0), p_uncond=0.1)
     hp = dict(m.hparams)
     assert hp["net"] == {"class_path": "gf.nets.mlp.MLPVelocityNet",
-                         "init_args": {"dim": 2, "num_classes": 3, "width": 32, "depth": 2}}
+                         "init_args": {"dim": 2, "num_classes": 3, "width": 32, "depth": 2, "two_time": False}}
     assert hp["scheduler"] == {"class_path": "gf.paths.VPScheduler", "init_args": {"beta_min": 0.2, "beta_max": 10.0}}
     trainer = Trainer(max_steps=1, logger=False, enable_progress_bar=False, enable_checkpointing=False,
                       enable_model_summary=False, accelerator="cpu", limit_val_batches=0)

@@ -159,7 +159,7 @@ def test_overfits_a_tiny_batch_and_trains_the_null_phone():
 def test_init_args_and_deepcopy():
     net = VoiceboxNet(**CONFIGS[1])
     assert isinstance(net, VelocityNet)
-    assert net.init_args == {**dict(ff_mult=4, dropout=0.0), **CONFIGS[1]}
+    assert net.init_args == {**dict(ff_mult=4, dropout=0.0, two_time=False), **CONFIGS[1]}
     assert net.class_path == "gf.nets.voicebox.VoiceboxNet"
     rebuilt = VoiceboxNet(**net.init_args)
     assert sum(p.numel() for p in rebuilt.parameters()) == sum(p.numel() for p in net.parameters())

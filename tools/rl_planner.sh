@@ -5,6 +5,8 @@
 #   bash tools/rl_planner.sh validate   # each checkpoint's own sweep on validation episodes (--seed 1, 10 episodes)
 #   bash tools/rl_planner.sh select     # per checkpoint: the best (sampler, w, T) on its validation rows (gf select)
 #   bash tools/rl_planner.sh test       # the chosen setting of every checkpoint on the test episodes (--seed 0, 20)
+#   bash tools/rl_planner.sh autoguide  # autoguidance (guide: the run's step-GUIDE_STEP checkpoint), validated and
+#                                       # its best cell tested like the CFG cells (rows in val|test/<m>_auto_s<seed>)
 #   bash tools/rl_planner.sh falls      # the fall analysis (tools/rl_falls.py) of each method's seed-0 choice
 #   bash tools/rl_planner.sh tables     # the output/loss table, the per-seed table and the fall figure
 # The methods (one training objective each; same net, data, horizon, batch and steps):
@@ -99,6 +101,23 @@ case "${1:-}" in
       done
     done
     ;;
+  autoguide)  # the same run's early checkpoint as the guide (Karras et al. 2024), at K = 5 and 10
+    for s in ${SEEDS:-0}; do
+      for m in ${METHODS:-v_ot}; do
+        c=$(ckpt "$m" "$s"); [ -f "$c" ] || { echo "skip $m s$s: no $c" >&2; continue; }
+        g=$(ls "$(run "$m" "$s")"/checkpoints/*-step=${GUIDE_STEP:-2000}.ckpt 2>/dev/null | head -1)
+        [ -n "$g" ] || { echo "skip $m s$s: no step-${GUIDE_STEP:-2000} guide" >&2; continue; }
+        solver=ancestral; [ "$m" = ddpm_v ] && solver=ddpm
+        A=(--ckpt "$c" --guide-ckpt "$g" --replan-every 4 --rtg 0.8 --noise-std 1.0 --solver $solver)
+        GF_NUM_THREADS=1 $GF evaluate --task rl "${A[@]}" --seed 1 --episodes "${EPV:-10}" --steps 5,10 \
+          --guidance 1.5,2.0,3.0 --temperature 0.25 --out "$OUT/val/${m}_auto_s$s" --resume
+        read -r steps w temp <<<"$($GF select --val "$OUT/val/${m}_auto_s$s" --metric normalized_return_mean \
+          --maximize --print steps,guidance,temperature)"
+        GF_NUM_THREADS=1 $GF evaluate --task rl "${A[@]}" --seed 0 --episodes "${EPT:-20}" --steps "$steps" \
+          --guidance "$w" --temperature "$temp" --out "$OUT/test/${m}_auto_s$s" --resume
+      done
+    done
+    ;;
   falls)  # why episodes end: each method's seed-0 checkpoint at its own chosen setting, 10 validation episodes
     R=()
     for m in ${METHODS:-flow v_ot ddpm_v}; do
@@ -116,5 +135,5 @@ case "${1:-}" in
     $PY tools/rl_planner_table.py outloss --root "$OUT" --methods flow flow_cs x1_ot x1_cs v_ot ddpm_v --seed 0
     $PY tools/rl_planner_table.py seeds --root "$OUT" --flow "${FLOW:-v_ot}" --baseline ddpm_v --seeds ${SEEDS:-0 1 2 3 4}
     ;;
-  *) echo "usage: bash tools/rl_planner.sh train|validate|select|test|falls|tables" >&2; exit 2 ;;
+  *) echo "usage: bash tools/rl_planner.sh train|validate|select|test|autoguide|falls|tables" >&2; exit 2 ;;
 esac

@@ -1,10 +1,14 @@
 """The contract every ``gf`` network follows.
 
-``net(t, x, cond=None, null_mask=None) -> Tensor`` with the shape of ``x``:
+``net(t, x, cond=None, null_mask=None, r=None) -> Tensor`` with the shape of ``x``:
 
 * ``t``: time in [0, 1], a scalar or a ``(B,)`` tensor (:meth:`VelocityNet.batch_time` broadcasts it);
 * ``cond``: the condition (class labels, a vector, a dict of tensors...), ``None`` for the null condition;
-* ``null_mask``: optional bool ``(B,)``; ``True`` replaces that sample's condition by the learned null token.
+* ``null_mask``: optional bool ``(B,)``; ``True`` replaces that sample's condition by the learned null token;
+* ``r``: a second time (MeanFlow's average velocity ``u(x, t, r)`` over ``[t, r]``, :mod:`gf.training.meanflow`),
+  read only by a net built with ``two_time=True``, which embeds ``h = r - t`` (:meth:`VelocityNet.interval_term`;
+  ``r=None`` is ``r = t``, the instantaneous velocity). A net built without it refuses ``r``; its parameters and
+  outputs are those it had before two-time nets existed, so its checkpoints load and sample as they did.
 
 The output is a velocity for :class:`gf.module.GuidedFlowModule` and a noise prediction for
 :class:`gf.diffusion.DiffusionModule`; the network does not need to know which.
@@ -61,8 +65,27 @@ class VelocityNet(nn.Module):
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
         return t.expand(x.shape[0]) if t.ndim == 0 else t
 
+    @property
+    def two_time(self) -> bool:
+        """Whether the net takes a second time ``r`` (built with ``two_time=True``: its submodule ``interval_emb``)."""
+        return self._modules.get("interval_emb") is not None
+
+    def interval_term(self, t: Tensor | float, r: Tensor | float | None, x: Tensor) -> Tensor | None:
+        """What a two-time net adds to its time embedding: ``interval_emb(r - t)`` (``r=None``: ``r = t``); ``None``
+        for a one-time net given no ``r``. A one-time net given ``r`` is an error naming the fix."""
+        emb = self._modules.get("interval_emb")
+        if emb is None:
+            if r is not None:
+                raise ValueError(f"{type(self).__name__} was built with one time (two_time=False) and cannot take a "
+                                 "second time r; a two-time (MeanFlow) model needs the net's two_time: true")
+            return None
+        t = self.batch_time(t, x)
+        h = torch.zeros_like(t) if r is None else self.batch_time(r, x) - t
+        return emb(h)
+
     @abstractmethod
-    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None,
+                r: Tensor | None = None) -> Tensor:
         ...
 
 

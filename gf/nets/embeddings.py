@@ -20,7 +20,7 @@ class SinusoidalTimeEmbedding(nn.Module):
         self.register_buffer("freqs", torch.exp(-math.log(max_period) * torch.arange(half) / half), persistent=False)
 
     def forward(self, t: Tensor) -> Tensor:
-        args = self.scale * t.float()[:, None] * self.freqs[None, :]
+        args = self.scale * t.to(torch.promote_types(t.dtype, torch.float32))[:, None] * self.freqs[None, :]
         return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
@@ -87,3 +87,34 @@ class VectorEmbedding(nn.Module):
             raise ValueError(f"condition must have {self.in_dim} features, got {cond.shape[1]}")
         null = _null_rows(null_mask, False, cond.shape[0], cond.device)
         return torch.where(null[:, None], self.null.expand(cond.shape[0], -1), self.mlp(cond))
+
+
+#: the scale of a two-time net's time features (``SinusoidalTimeEmbedding(scale=...)`` of ``t`` and of ``h = r - t``).
+#: MeanFlow's target differentiates the net in ``t`` (:mod:`gf.training.meanflow`): at the one-time nets' ``1000 t``
+#: the features' derivative is ~1000 and the ``r != t`` samples' targets swamp the loss (on two 2-D Gaussians, 600
+#: steps: one jump's sample spread 0.20 at scale 1000, as one Euler step's 0.20, against 0.28 at 30 and 0.33 at 1;
+#: the data's is 0.5). One-time nets keep 1000.
+TWO_TIME_SCALE = 1.0
+
+
+def time_feature_scale(two_time: bool) -> float:
+    """The scale of a net's sinusoidal time features: :data:`TWO_TIME_SCALE` for a two-time net, else 1000."""
+    return TWO_TIME_SCALE if two_time else 1000.0
+
+
+class IntervalEmbedding(nn.Module):
+    """Embedding of a two-time net's interval ``h = r - t`` (MeanFlow's ``u(x, t, r)``, :mod:`gf.training.meanflow`):
+    sinusoidal features of ``h``, a hidden layer, and an output layer initialised to zero, so a net that gains it
+    starts as the one-time net it extends (``u(x, t, r) = u(x, t)`` at initialisation, for every ``r``)."""
+
+    def __init__(self, freq_dim: int, out_dim: int, hidden: int | None = None, act: type[nn.Module] = nn.SiLU) -> None:
+        super().__init__()
+        hidden = out_dim if hidden is None else hidden
+        self.mlp = nn.Sequential(SinusoidalTimeEmbedding(freq_dim, scale=TWO_TIME_SCALE), nn.Linear(freq_dim, hidden),
+                                 act(),
+                                 nn.Linear(hidden, out_dim))
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, h: Tensor) -> Tensor:
+        return self.mlp(h)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from gf.nets.base import VelocityNet
-from gf.nets.embeddings import SinusoidalTimeEmbedding, _null_rows
+from gf.nets.embeddings import IntervalEmbedding, SinusoidalTimeEmbedding, _null_rows, time_feature_scale
 
 __all__ = ["TemporalUNet", "ResidualTemporalBlock", "Conv1dBlock", "ReturnEmbedding"]
 
@@ -100,6 +100,7 @@ class TemporalUNet(VelocityNet):
         dim_mults: Sequence[int] = (1, 4, 8),
         cond_dim: int | None = 1,
         kernel_size: int = 5,
+        two_time: bool = False,
     ) -> None:
         super().__init__()
         dim_mults = tuple(int(m) for m in dim_mults)
@@ -111,8 +112,11 @@ class TemporalUNet(VelocityNet):
         self.transition_dim, self.horizon = transition_dim, horizon
         dims = [transition_dim, *(dim * m for m in dim_mults)]
         in_out = list(zip(dims[:-1], dims[1:]))
-        self.time_emb = nn.Sequential(SinusoidalTimeEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(),
+        self.time_emb = nn.Sequential(SinusoidalTimeEmbedding(dim, scale=time_feature_scale(two_time)),
+                                      nn.Linear(dim, 4 * dim), nn.Mish(),
                                       nn.Linear(4 * dim, dim))
+        if two_time:  # a two-time net u(x, t, r) (gf.nets.base)
+            self.interval_emb = IntervalEmbedding(dim, dim, 4 * dim, nn.Mish)
         self.cond_emb = ReturnEmbedding(cond_dim, dim) if cond_dim is not None else None
         emb_dim = 2 * dim if cond_dim is not None else dim
         last = len(in_out) - 1
@@ -135,12 +139,16 @@ class TemporalUNet(VelocityNet):
             ]))
         self.final = nn.Sequential(Conv1dBlock(dim, dim, kernel_size), nn.Conv1d(dim, transition_dim, 1))
 
-    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None,
+                r: Tensor | None = None) -> Tensor:
         if x.ndim != 3 or x.shape[1] != self.horizon or x.shape[2] != self.transition_dim:
             raise ValueError(f"TemporalUNet expects x of shape (B, {self.horizon}, {self.transition_dim}), "
                              f"got {tuple(x.shape)}")
         b = x.shape[0]
         emb = self.time_emb(self.batch_time(t, x))
+        extra = self.interval_term(t, r, x)
+        if extra is not None:
+            emb = emb + extra
         if self.cond_emb is not None:
             emb = torch.cat([emb, self.cond_emb(cond, null_mask, b)], dim=-1)
         h = x.transpose(1, 2)

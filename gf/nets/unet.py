@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gf.nets.base import VelocityNet
-from gf.nets.embeddings import ClassEmbedding, SinusoidalTimeEmbedding
+from gf.nets.embeddings import ClassEmbedding, IntervalEmbedding, SinusoidalTimeEmbedding, time_feature_scale
 
 __all__ = ["ADMUNet", "ResBlock", "AttentionBlock", "norm_groups"]
 
@@ -145,6 +145,7 @@ class ADMUNet(VelocityNet):
         num_head_channels: int = 64,
         dropout: float = 0.1,
         num_classes: int | None = 1000,
+        two_time: bool = False,
     ) -> None:
         super().__init__()
         levels = len(channel_mult)
@@ -154,9 +155,12 @@ class ADMUNet(VelocityNet):
         emb_dim = 4 * model_channels
         freq_dim = 2 * ((model_channels + 1) // 2)
         self.time_embed = nn.Sequential(
-            SinusoidalTimeEmbedding(freq_dim), nn.Linear(freq_dim, emb_dim), nn.SiLU(), nn.Linear(emb_dim, emb_dim)
+            SinusoidalTimeEmbedding(freq_dim, scale=time_feature_scale(two_time)), nn.Linear(freq_dim, emb_dim), nn.SiLU(),
+            nn.Linear(emb_dim, emb_dim)
         )
         self.class_embed = ClassEmbedding(num_classes, emb_dim) if num_classes is not None else None
+        if two_time:  # a two-time net u(x, t, r) (gf.nets.base)
+            self.interval_emb = IntervalEmbedding(freq_dim, emb_dim)
         attn = set(int(r) for r in attention_resolutions)
 
         self.input_conv = nn.Conv2d(in_channels, model_channels, 3, padding=1)
@@ -189,13 +193,17 @@ class ADMUNet(VelocityNet):
                 self.up.append(_Stage(layers))
         self.out = nn.Sequential(normalization(ch), nn.SiLU(), zero_module(nn.Conv2d(ch, in_channels, 3, padding=1)))
 
-    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None,
+                r: Tensor | None = None) -> Tensor:
         if x.ndim != 4 or x.shape[1] != self.in_channels or x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
             raise ValueError(
                 f"ADMUNet expects x of shape (B, {self.in_channels}, {self.image_size}, {self.image_size}), "
                 f"got {tuple(x.shape)}"
             )
         emb = self.time_embed(self.batch_time(t, x))
+        extra = self.interval_term(t, r, x)
+        if extra is not None:
+            emb = emb + extra
         if self.class_embed is not None:
             emb = emb + self.class_embed(cond, null_mask, batch=x.shape[0]).to(emb.dtype)
         h = self.input_conv(x)

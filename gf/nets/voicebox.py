@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gf.nets.base import VelocityNet
-from gf.nets.embeddings import SinusoidalTimeEmbedding, _null_rows
+from gf.nets.embeddings import IntervalEmbedding, SinusoidalTimeEmbedding, _null_rows, time_feature_scale
 
 __all__ = ["VoiceboxNet", "VoiceboxTransformer", "TransformerLayer", "ConvPositionalEmbedding", "VOICEBOX_FULL_SIZE"]
 
@@ -162,6 +162,7 @@ class VoiceboxNet(VelocityNet):
         dropout: float = 0.0,
         conv_pos_kernel: int = 31,
         conv_pos_groups: int = 16,
+        two_time: bool = False,
     ) -> None:
         super().__init__()
         if d_model % 2:
@@ -173,8 +174,11 @@ class VoiceboxNet(VelocityNet):
         self.phone_emb = nn.Embedding(num_phones + 1, phone_dim)  # row num_phones: the learned null phone
         self.inp = nn.Linear(2 * n_mels + phone_dim, d_model)
         self.conv_pos = ConvPositionalEmbedding(d_model, conv_pos_kernel, conv_pos_groups)
-        self.time_emb = nn.Sequential(SinusoidalTimeEmbedding(d_model), nn.Linear(d_model, d_model), nn.SiLU(),
+        self.time_emb = nn.Sequential(SinusoidalTimeEmbedding(d_model, scale=time_feature_scale(two_time)),
+                                      nn.Linear(d_model, d_model), nn.SiLU(),
                                       nn.Linear(d_model, d_model))
+        if two_time:  # a two-time net u(x, t, r) (gf.nets.base)
+            self.interval_emb = IntervalEmbedding(d_model, d_model)
         self.transformer = VoiceboxTransformer(d_model, num_layers, num_heads, ff_mult, dropout)
         self.out = nn.Linear(d_model, n_mels)
 
@@ -211,7 +215,8 @@ class VoiceboxNet(VelocityNet):
                              f"{self.num_phones}), got [{int(phones.min())}, {int(phones.max())}]")
         return phones, context, frame_mask
 
-    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None) -> Tensor:
+    def forward(self, t: Tensor, x: Tensor, cond: Any = None, null_mask: Tensor | None = None,
+                r: Tensor | None = None) -> Tensor:
         if x.ndim != 3 or x.shape[2] != self.n_mels:
             raise ValueError(f"VoiceboxNet expects x of shape (B, T, {self.n_mels}), got {tuple(x.shape)}")
         b, n = x.shape[:2]
@@ -234,7 +239,11 @@ class VoiceboxNet(VelocityNet):
 
         h = self.inp(torch.cat([x, context, self.phone_emb(phones).to(x.dtype)], dim=-1))
         h = self.conv_pos(h, frame_mask)
-        h = torch.cat([self.time_emb(t).to(h.dtype)[:, None, :], h], dim=1)
+        temb = self.time_emb(t)
+        extra = self.interval_term(t, r, x)
+        if extra is not None:
+            temb = temb + extra
+        h = torch.cat([temb.to(h.dtype)[:, None, :], h], dim=1)
         key_mask = None
         if frame_mask is not None:
             key_mask = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), frame_mask], dim=1)

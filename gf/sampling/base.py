@@ -7,7 +7,8 @@ path's scheduler. Each sampler class declares
 
 * ``name`` (and ``aliases``), a one-line ``description``;
 * ``stages``: evaluations of the field per step (``None``: adaptive, it chooses its own steps);
-* ``kind``: ``"ode"`` (reads only the velocity) or ``"path"`` (reads the denoiser and the scheduler);
+* ``kind``: ``"ode"`` (reads only the velocity), ``"path"`` (reads the denoiser and the scheduler) or ``"jump"``
+  (reads a two-time model's average velocity ``u(x, t, r)``, :mod:`gf.training.meanflow`);
 * ``Options``: a frozen dataclass of its options, each declared with :func:`option` (type, default, help,
   choices, a check, whether the CLI sweeps a comma-separated list of it);
 * :meth:`Sampler.stochastic` (whether these options inject noise) and :meth:`Sampler.sample`.
@@ -38,6 +39,9 @@ __all__ = ["Option", "option", "SamplerOptions", "NoOptions", "SamplingProblem",
 
 #: the fields every spec has, whatever the sampler (the row fields before the sampler's options)
 COMMON_FIELDS = ("solver", "steps", "guidance", "seed", "precision", "noise_std", "guide")
+
+#: what a sampler reads of a :class:`SamplingProblem` (``Sampler.kind``)
+SAMPLER_KINDS = ("ode", "path", "jump")
 
 _order = itertools.count()
 
@@ -142,8 +146,10 @@ class NoOptions(SamplerOptions):
 class SamplingProblem:
     """What a sampler integrates: the starting noise ``x0`` at ``t = 0``; ``velocity(t, x)``, the guided field
     (one NFE per call); for path samplers ``denoiser(options)`` (a ``(t, x) -> Denoised`` for those options, e.g.
-    their clipping) and the path's ``scheduler``; ``grid(time_grid_name)``, the flow times of ``steps`` steps
-    (``None``: the solver's own uniform grid); ``known`` coordinates held fixed; ``generator`` for injected noise."""
+    their clipping) and the path's ``scheduler``; for jump samplers ``average_velocity(t, r, x)``, the guided average
+    velocity over ``[t, r]`` of a two-time model (one NFE per call; it raises for a one-time net);
+    ``grid(time_grid_name)``, the flow times of ``steps`` steps (``None``: the solver's own uniform grid);
+    ``known`` coordinates held fixed; ``generator`` for injected noise."""
 
     x0: Tensor
     velocity: Callable[[Tensor, Tensor], Tensor]
@@ -154,6 +160,7 @@ class SamplingProblem:
     known: Any = None
     generator: torch.Generator | None = None
     return_trajectory: bool = False
+    average_velocity: Callable[[Tensor, Tensor, Tensor], Tensor] | None = None
 
     def time_grid(self, name: str = "uniform") -> Tensor | None:
         return None if self.grid is None else self.grid(name)
@@ -201,8 +208,8 @@ def register_sampler(cls: type[Sampler]) -> type[Sampler]:
     declaration differs from another sampler's option of the same name."""
     if not (isinstance(cls, type) and issubclass(cls, Sampler)) or not cls.name:
         raise TypeError(f"register_sampler needs a Sampler subclass with a name, got {cls!r}")
-    if cls.kind not in ("ode", "path"):
-        raise ValueError(f"sampler {cls.name!r}: kind must be 'ode' or 'path', got {cls.kind!r}")
+    if cls.kind not in SAMPLER_KINDS:
+        raise ValueError(f"sampler {cls.name!r}: kind must be one of {', '.join(SAMPLER_KINDS)}, got {cls.kind!r}")
     if not (dataclasses.is_dataclass(cls.Options) and issubclass(cls.Options, SamplerOptions)):
         raise TypeError(f"sampler {cls.name!r}: Options must be a frozen dataclass subclassing SamplerOptions")
     known = all_options()

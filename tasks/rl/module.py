@@ -32,6 +32,7 @@ from gf.diffusion import DiffusionModule
 from gf.module import GuidedFlowModule
 from gf.paths import Scheduler
 from gf.sampling.ode import Known
+from gf.training.objective import TrainingObjective
 from tasks.rl.idm import InverseDynamics
 
 __all__ = ["PlannerParts", "FlowPlanner", "DiffusionPlanner", "first_state_known", "PLANNING_DEFAULTS",
@@ -243,6 +244,8 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
             trains the flow on Decision Diffuser's noise levels with DDPM-v's loss weighting.
         planning: how ``gf evaluate --task rl`` plans with this checkpoint when its flags do not say: ``rtg``,
             ``replan_every``, ``warm_start`` over :data:`PLANNING_DEFAULTS` (both planners take it).
+        objective: ``None`` (the CFM loss) or a training objective such as
+            :class:`gf.training.meanflow.MeanFlowObjective` (a one-step planner, ``solver: meanflow``).
 
     Its ``sampling`` default: Euler, 10 steps, ``w = 1.5``.
     """
@@ -269,10 +272,11 @@ class FlowPlanner(PlannerParts, GuidedFlowModule):
         train_time: str = "uniform",
         loss_weighting: str = "none",
         planning: dict[str, Any] | None = None,
+        objective: TrainingObjective | None = None,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, nonfinite=nonfinite,
-                         compile=compile, train_time=train_time, loss_weighting=loss_weighting)
+                         compile=compile, train_time=train_time, loss_weighting=loss_weighting, objective=objective)
         self._init_planner(obs_dim, act_dim, idm_hidden, idm_dropout, idm_lr, idm_pairs_per_window, planning)
 
 

@@ -36,6 +36,7 @@ from datamodules.mel import PhoneVocab
 from gf.module import GuidedFlowModule
 from gf.paths import Scheduler
 from gf.guidance.schedules import GuidanceSchedule, weight_at
+from gf.training.objective import TrainingObjective
 from tasks.tts.duration import DurationPredictor
 
 __all__ = ["Prompt", "SynthesisOutput", "TTSFlowModule", "draw_frame_spans"]
@@ -105,6 +106,8 @@ class TTSFlowModule(GuidedFlowModule):
         nonfinite: ``"error"`` or ``"skip"`` for a non-finite training loss (:class:`gf.module.GuidedFlowModule`).
         train_time, loss_weighting: the distribution of training times (e.g. ``logit_normal:0:1``, as F5-TTS) and
             the loss weighting (:mod:`gf.training.time_sampling`).
+        objective: ``None`` (the CFM loss) or e.g. :class:`gf.training.meanflow.MeanFlowObjective` (few-step
+            synthesis with ``solver: meanflow``; the net needs ``two_time: true``).
     """
 
     sampling_defaults = {"solver": "midpoint", "steps": 16, "guidance": 1.0}
@@ -129,10 +132,11 @@ class TTSFlowModule(GuidedFlowModule):
         compile: bool | dict[str, Any] = False,
         train_time: str = "uniform",
         loss_weighting: str = "none",
+        objective: TrainingObjective | None = None,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, nonfinite=nonfinite,
-                         compile=compile, train_time=train_time, loss_weighting=loss_weighting)
+                         compile=compile, train_time=train_time, loss_weighting=loss_weighting, objective=objective)
         lo, hi = (float(v) for v in mask_fraction)
         if not 0.0 < lo <= hi <= 1.0:
             raise ValueError(f"mask_fraction must satisfy 0 < lo <= hi <= 1, got {mask_fraction}")

@@ -1,0 +1,46 @@
+"""Training objectives other than the paper's CFM loss, chosen by ``GuidedFlowModule(objective=...)``.
+
+The CFM loss of ``e:cfm_loss`` is the module's own (:meth:`gf.module.GuidedFlowModule.loss`, ``objective=None``).
+An objective is one class with :meth:`TrainingObjective.loss`, given the module (its net, path, training-time
+distribution and ``p_uncond``) and the batch with the module's ``known`` coordinates and ``loss_mask``, as the CFM
+loss is; a config names it by ``class_path`` (``model.init_args.objective``) and the checkpoint records it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__ = ["TrainingObjective", "masked_mean_per_sample"]
+
+
+class TrainingObjective(ABC):
+    """One training objective of a :class:`gf.module.GuidedFlowModule` (module docstring)."""
+
+    #: the sampler a model trained with this objective samples with when its config names none
+    default_solver: str | None = None
+
+    def check_module(self, module: Any) -> None:
+        """Refuse a module this objective cannot train (a ``ValueError`` naming the module and the fix)."""
+
+    @abstractmethod
+    def loss(self, module: Any, x1: Tensor, cond: Any, generator: torch.Generator | None = None, known: Any = None,
+             loss_mask: Tensor | None = None) -> Tensor:
+        """The scalar loss of a batch ``x1`` with conditions ``cond``; ``known`` is ``None`` or a
+        :class:`gf.sampling.ode.Known` already on ``x1``'s device (the module converts it)."""
+
+
+def masked_mean_per_sample(err: Tensor, known: Any = None, loss_mask: Tensor | None = None) -> Tensor:
+    """``(B,)``: each sample's mean of ``err`` over its coordinates not in ``known`` and in ``loss_mask`` (the
+    coordinates the CFM loss counts, :meth:`gf.module.GuidedFlowModule.regression_loss`)."""
+    free = torch.ones((), dtype=torch.bool, device=err.device)
+    if known is not None:
+        free = free & ~known.mask
+    if loss_mask is not None:
+        free = free & loss_mask.to(device=err.device, dtype=torch.bool)
+    free = free.expand_as(err).to(err.dtype)
+    dims = tuple(range(1, err.ndim))
+    return (err * free).sum(dims) / free.sum(dims).clamp(min=1.0)
