@@ -219,7 +219,7 @@ def test_config_errors_in_one_line(tmp_path):
     with pytest.raises(ConfigError) as e:
         GFCLI(args=["fit", "-c", str(bad)], run=False)
     assert str(e.value) == (f"{bad} line {line}: model.init_args.net.init_args.widht: unknown key; did you mean "
-                            "'width'? gf.nets.MLPVelocityNet takes: dim, num_classes, width, depth")
+                            "'width'? gf.nets.MLPVelocityNet takes: dim, num_classes, width, depth, two_time")
     with pytest.raises(ConfigError, match=r"^--trainer.max_steps \(command line\): expected int, found 'abc'$"):
         GFCLI(args=["fit", "-c", str(CONFIGS / "toy2d.yaml"), "--trainer.max_steps", "abc"], run=False)
 

@@ -52,10 +52,12 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
         model_head = """  class_path: tasks.rl.module.FlowPlanner
   init_args:
     scheduler: null  # FM-OT: alpha_t = t, sigma_t = 1 - t"""
-        sampler = """    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
-      solver: euler
-      steps: 10
-      guidance: 1.5"""
+        sampler = """    sampling:  # gf evaluate/sample's default: chosen on hopper-medium's validation episodes (results/notes/rl.md,
+      # "The planner study"): the path's posterior step at T = 0.25, 5 NFE, w = 1
+      solver: ancestral
+      steps: 5
+      guidance: 1.0
+      temperature: 0.25"""
         roll_sampling = "{}  # the model's sampling (model.init_args.sampling)"
     elif method == "meanflow":
         model_head = """  class_path: tasks.rl.module.FlowPlanner
@@ -82,11 +84,16 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
       init_args:
         num_timesteps: 200
     prediction: {prediction}"""
-        sampler = """    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+        ddpm_w, ddpm_t = ("1.5", "0.25") if method == "diffusion_v" else ("2.0", "0.5")
+        ddpm_why = ("(w, T) chosen on hopper-medium's validation episodes\n      # at K = 10, sampled at K = 100 "
+                    "(results/notes/rl.md, \"The planner study\")" if method == "diffusion_v" else
+                    "low-temperature ancestral sampling\n      # (the paper sweeps T 0.1, 0.25, 0.5)")
+        ddpm_steps = 100 if method == "diffusion_v" else 200
+        sampler = f"""    sampling:  # gf evaluate/sample's default: {ddpm_why}
       solver: ddpm
-      steps: 200
-      guidance: 2.0
-      temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
+      steps: {ddpm_steps}
+      guidance: {ddpm_w}
+      temperature: {ddpm_t}
       # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
       # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha
       # multiplies the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized
@@ -159,6 +166,9 @@ model:
     idm_dropout: 0.1
     idm_lr: 0.0001
     idm_pairs_per_window: {idm_pairs}
+    planning:  # how gf evaluate --task rl plans when its flags do not say (every measurement here replanned every 4)
+      rtg: {rtg}
+      replan_every: 4
 data:
   class_path: datamodules.d4rl.D4RLDataModule
   init_args:

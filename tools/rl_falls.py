@@ -22,7 +22,6 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from gf.evaluation.sweep import load_module  # noqa: E402
-from gf.sampling.spec import SampleSpec  # noqa: E402
 from tasks.rl.falls import StateSetter, analyse_episode, idm_on_data, record_episodes, summarize_episodes  # noqa: E402
 from tasks.rl.planner import PlanSettings  # noqa: E402
 from tasks.rl.rollout import episode_seeds  # noqa: E402
@@ -40,14 +39,15 @@ COLUMNS = [("length_mean", "episode length", "{:.0f}"), ("falls", "falls", "{}")
            ("final_max_abs_z", "largest |z| at the end", "{:.1f}")]
 
 
-def parse_spec(text: str) -> SampleSpec:
+def parse_fields(text: str) -> dict:
+    """``FIELD=VALUE,...`` as spec fields (the solver a string, steps an integer, the rest numbers)."""
     kw = {}
     for part in text.split(","):
         if "=" not in part:
             raise ValueError(f"--run settings: expected FIELD=VALUE[,...], got {part!r} in {text!r}")
         k, v = (s.strip() for s in part.split("=", 1))
         kw[k] = v if k == "solver" else (int(v) if k == "steps" else float(v))
-    return SampleSpec(**kw)
+    return kw
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -70,7 +70,8 @@ def main(argv: list[str] | None = None) -> None:
     for label, ckpt, text in a.run:
         module = load_module(ckpt)
         meta = module.rl_meta
-        spec = parse_spec(text).replace(noise_std=a.noise_std)
+        # the checkpoint's own sampling (its clip_x1, time grid...) with the fields given here, as gf evaluate does
+        spec = module.resolve_spec(**parse_fields(text), noise_std=a.noise_std)
         settings = PlanSettings(spec=spec, rtg=a.rtg, replan_every=a.replan_every)
         env_id = meta["env_id"]
         setter = StateSetter(env_id)

@@ -5,6 +5,9 @@
 #   bash tools/rl_planner.sh validate   # each checkpoint's own sweep on validation episodes (--seed 1, 10 episodes)
 #   bash tools/rl_planner.sh select     # per checkpoint: the best (sampler, w, T) on its validation rows (gf select)
 #   bash tools/rl_planner.sh test       # the chosen setting of every checkpoint on the test episodes (--seed 0, 20)
+#   bash tools/rl_planner.sh replan1    # the same checkpoints replanning every env step (the paper's loop), validated
+#                                       # at K = 5, 10 (ddpm_v: 10) with the K = 10 sweep's w around its choice
+#                                       # (rows in val/<m>_r1_s<seed>)
 #   bash tools/rl_planner.sh autoguide  # autoguidance (guide: the run's step-GUIDE_STEP checkpoint), validated and
 #                                       # its best cell tested like the CFG cells (rows in val|test/<m>_auto_s<seed>)
 #   bash tools/rl_planner.sh falls      # the fall analysis (tools/rl_falls.py) of each method's seed-0 choice
@@ -26,6 +29,9 @@ STEPS=${STEPS:-8000}
 DATA=${DATA:-data/d4rl/hopper-medium-s0.hdf5}
 ROOT=${ROOT:-runs/d4rl/planner}
 OUT=${OUT:-results/rl/planner}
+# REUSE_OTHER_CODE=1: --resume keeps rows written by other code (gf's --reuse-other-code; e.g. after a commit that
+# does not touch the planners, checked by recomputing a cell)
+RE=(); [ -n "${REUSE_OTHER_CODE:-}" ] && RE=(--reuse-other-code)
 OT='{"class_path":"gf.paths.CondOTScheduler"}'
 CS='{"class_path":"gf.paths.CosineScheduler"}'
 run() { echo "$ROOT/$1_s$2"; }
@@ -60,7 +66,7 @@ case "${1:-}" in
     for s in ${SEEDS:-0}; do
       for m in ${METHODS:-flow v_ot ddpm_v}; do
         c=$(ckpt "$m" "$s"); [ -f "$c" ] || { echo "skip $m s$s: no $c" >&2; continue; }
-        V=(--ckpt "$c" --seed 1 --episodes "${EPV:-10}" --replan-every 4 --rtg 0.8 --noise-std 1.0 --out "$OUT/val/${m}_s$s" --resume)
+        V=(--ckpt "$c" --seed 1 --episodes "${EPV:-10}" --replan-every 4 --rtg 0.8 --noise-std 1.0 --out "$OUT/val/${m}_s$s" --resume "${RE[@]}")
         case "$m" in
           ddpm_v)  # Decision Diffuser's sampler; its K = 100 test takes the (w, T) chosen here at K = 10
             GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver ddpm --steps 10 --guidance 1.0,1.5,2.0 \
@@ -93,11 +99,23 @@ case "${1:-}" in
         [ -f "$OUT/val/${m}_s$s.json" ] || continue
         read -r solver steps w temp <<<"$($GF select --val "$OUT/val/${m}_s$s" --metric normalized_return_mean \
           --maximize --print solver,steps,guidance,temperature)"
-        T=(); [ "$temp" = None ] || [ "$temp" = "" ] || T=(--temperature "$temp")
+        T=(); [ "$temp" = None ] || [ "$temp" = "" ] || [ "$temp" = - ] || T=(--temperature "$temp")
         ks=$steps; [ "$m" = ddpm_v ] && ks=$steps,100
         GF_NUM_THREADS=1 $GF evaluate --task rl --ckpt "$(ckpt "$m" "$s")" --seed 0 --episodes "${EPT:-20}" --replan-every 4 \
           --rtg 0.8 --noise-std 1.0 --solver "$solver" --steps "$ks" --guidance "$w" "${T[@]}" \
-          --out "$OUT/test/${m}_s$s" --resume
+          --out "$OUT/test/${m}_s$s" --resume "${RE[@]}"
+      done
+    done
+    ;;
+  replan1)  # replanning every env step instead of every 4 (validation episodes only)
+    for s in ${SEEDS:-0}; do
+      for m in ${METHODS:-flow v_ot ddpm_v}; do
+        c=$(ckpt "$m" "$s"); [ -f "$c" ] || { echo "skip $m s$s: no $c" >&2; continue; }
+        V=(--ckpt "$c" --seed 1 --episodes "${EPV:-10}" --replan-every 1 --rtg 0.8 --noise-std 1.0 --out "$OUT/val/${m}_r1_s$s" --resume "${RE[@]}")
+        case "$m" in
+          ddpm_v) GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver ddpm --steps 10 --guidance 1.0,1.5,2.0 --temperature 0.25 ;;
+          *) GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver ancestral --steps 5,10 --guidance 1.0,1.5,2.0,2.5 --temperature 0.25 ;;
+        esac
       done
     done
     ;;
@@ -110,11 +128,11 @@ case "${1:-}" in
         solver=ancestral; [ "$m" = ddpm_v ] && solver=ddpm
         A=(--ckpt "$c" --guide-ckpt "$g" --replan-every 4 --rtg 0.8 --noise-std 1.0 --solver $solver)
         GF_NUM_THREADS=1 $GF evaluate --task rl "${A[@]}" --seed 1 --episodes "${EPV:-10}" --steps 5,10 \
-          --guidance 1.5,2.0,3.0 --temperature 0.25 --out "$OUT/val/${m}_auto_s$s" --resume
+          --guidance 1.5,2.0,3.0 --temperature 0.25 --out "$OUT/val/${m}_auto_s$s" --resume "${RE[@]}"
         read -r steps w temp <<<"$($GF select --val "$OUT/val/${m}_auto_s$s" --metric normalized_return_mean \
           --maximize --print steps,guidance,temperature)"
         GF_NUM_THREADS=1 $GF evaluate --task rl "${A[@]}" --seed 0 --episodes "${EPT:-20}" --steps "$steps" \
-          --guidance "$w" --temperature "$temp" --out "$OUT/test/${m}_auto_s$s" --resume
+          --guidance "$w" --temperature "$temp" --out "$OUT/test/${m}_auto_s$s" --resume "${RE[@]}"
       done
     done
     ;;
@@ -124,8 +142,9 @@ case "${1:-}" in
       [ -f "$OUT/val/${m}_s0.json" ] || continue
       read -r solver steps w temp <<<"$($GF select --val "$OUT/val/${m}_s0" --metric normalized_return_mean \
         --maximize --print solver,steps,guidance,temperature)"
-      [ "$m" = ddpm_v ] && steps=100  # the baseline as the goal has it
-      set=solver=$solver,steps=$steps,guidance=$w; [ "$temp" = None ] || set=$set,temperature=$temp
+      # each at its chosen K (DDPM-v's K = 10: its episodes already run to the time limit there; K = 100 costs 10x)
+      [ "$m" = ddpm_v ] && steps=${DDPM_FALLS_K:-$steps}
+      set=solver=$solver,steps=$steps,guidance=$w; [ "$temp" = None ] || [ "$temp" = - ] || set=$set,temperature=$temp
       R+=(--run "$m" "$(ckpt "$m" 0)" "$set")
     done
     GF_NUM_THREADS=${GF_NUM_THREADS:-1} $PY tools/rl_falls.py --data "$DATA" --seed 1 --episodes "${EPV:-10}" \
@@ -135,5 +154,5 @@ case "${1:-}" in
     $PY tools/rl_planner_table.py outloss --root "$OUT" --methods flow flow_cs x1_ot x1_cs v_ot ddpm_v --seed 0
     $PY tools/rl_planner_table.py seeds --root "$OUT" --flow "${FLOW:-v_ot}" --baseline ddpm_v --seeds ${SEEDS:-0 1 2 3 4}
     ;;
-  *) echo "usage: bash tools/rl_planner.sh train|validate|select|test|autoguide|falls|tables" >&2; exit 2 ;;
+  *) echo "usage: bash tools/rl_planner.sh train|validate|select|test|replan1|autoguide|falls|tables" >&2; exit 2 ;;
 esac

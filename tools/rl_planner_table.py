@@ -29,7 +29,7 @@ DET = ("euler", "ddim")
 STOCH = ("ancestral", "ddpm")
 NAMES = {"flow": "velocity, FM-OT (the paper's)", "flow_cs": "velocity, FM-CS", "x1_ot": "x1 (data), FM-OT",
          "x1_cs": "x1 (data), FM-CS", "v_ot": "v, FM-OT", "ddpm_v": "DDPM-v (200-knot cosine, v)",
-         "v_ot_auto": "v, FM-OT, autoguided by its step-2000 checkpoint",
+         "v_ot_auto": "v, FM-OT, autoguided (guide: its step-2000 or -6000 checkpoint, chosen on validation)",
          "flow_auto": "velocity, FM-OT, autoguided by its step-2000 checkpoint"}
 
 

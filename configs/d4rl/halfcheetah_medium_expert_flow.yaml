@@ -57,14 +57,19 @@ model:
       class_path: torch.optim.Adam
       init_args:
         lr: 0.0001
-    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
-      solver: euler
-      steps: 10
-      guidance: 1.5
+    sampling:  # gf evaluate/sample's default: chosen on hopper-medium's validation episodes (results/notes/rl.md,
+      # "The planner study"): the path's posterior step at T = 0.25, 5 NFE, w = 1
+      solver: ancestral
+      steps: 5
+      guidance: 1.0
+      temperature: 0.25
     idm_hidden: 1024
     idm_dropout: 0.1
     idm_lr: 0.0001
     idm_pairs_per_window: null
+    planning:  # how gf evaluate --task rl plans when its flags do not say (every measurement here replanned every 4)
+      rtg: 0.5
+      replan_every: 4
 data:
   class_path: datamodules.d4rl.D4RLDataModule
   init_args:

@@ -72,6 +72,9 @@ model:
     idm_dropout: 0.1
     idm_lr: 0.0001
     idm_pairs_per_window: 8
+    planning:  # how gf evaluate --task rl plans when its flags do not say (every measurement here replanned every 4)
+      rtg: 0.5
+      replan_every: 4
 data:
   class_path: datamodules.d4rl.D4RLDataModule
   init_args:

@@ -61,11 +61,12 @@ model:
       class_path: torch.optim.Adam
       init_args:
         lr: 0.0005
-    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
+    sampling:  # gf evaluate/sample's default: (w, T) chosen on hopper-medium's validation episodes
+      # at K = 10, sampled at K = 100 (results/notes/rl.md, "The planner study")
       solver: ddpm
-      steps: 200
-      guidance: 2.0
-      temperature: 0.5  # low-temperature ancestral sampling (the paper sweeps 0.1, 0.25, 0.5)
+      steps: 100
+      guidance: 1.5
+      temperature: 0.25
       # Clip x1_hat in ddpm/ddim steps, as Decision Diffuser does (clip_denoised, its data in [-1, 1]). Needed: the
       # first step of the 200-step cosine schedule has alpha = 2.5e-4, so x1_hat = (x - sigma eps) / alpha
       # multiplies the net's eps error by ~4000 and unclipped plans reach |x| ~ 2000. States here are standardized
@@ -75,6 +76,9 @@ model:
     idm_dropout: 0.1
     idm_lr: 0.0001
     idm_pairs_per_window: 8
+    planning:  # how gf evaluate --task rl plans when its flags do not say (every measurement here replanned every 4)
+      rtg: 0.8
+      replan_every: 4
 data:
   class_path: datamodules.d4rl.D4RLDataModule
   init_args:
