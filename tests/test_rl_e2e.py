@@ -82,7 +82,7 @@ def test_fit_then_evaluate(method, data, tmp_path):
     solver = (["--solver", "ddpm,ddim", "--temperature", "0.1,0.5"] if method == "diffusion" else
               ["--solver", "euler,ancestral,sde", "--temperature", "0.5"])
     args = ["evaluate", "--task", "rl", "--ckpt", run, "--episodes", 2, "--max-episode-steps", 5, "--guidance",
-            "1,2", "--steps", 2, "--out", out, "--no-progress", *solver]
+            "1,2", "--steps", 2, "--replan-every", 1, "--out", out, "--no-progress", *solver]  # a plan every step
     gf(*args, cwd=tmp_path)
     rows = json.loads((tmp_path / "eval.json").read_text())
     per_w = 3  # diffusion: ddpm at 2 temperatures + ddim; flow: euler, ancestral, sde
