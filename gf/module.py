@@ -58,7 +58,7 @@ from gf.sampling.base import SamplingProblem, get_sampler
 from gf.sampling.ode import Known, ODESolution
 from gf.sampling.path import Denoised
 from gf.sampling.time_grids import check_time_grid, parse_time_grid
-from gf.training.objective import TrainingObjective
+from gf.training.objective import TrainingObjective, free_coordinates
 from gf.training.time_sampling import loss_weight, parse_time_sampler
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
@@ -454,12 +454,7 @@ class GuidedFlowModule(LightningModule):
             err = err * weight
         if known is None and loss_mask is None:
             return torch.mean(err)
-        free = torch.ones((), dtype=torch.bool, device=err.device)
-        if known is not None:
-            free = free & ~known.mask
-        if loss_mask is not None:
-            free = free & loss_mask.to(device=err.device, dtype=torch.bool)
-        free = free.expand_as(err).to(err.dtype)
+        free = free_coordinates(err, known, loss_mask)
         return (err * free).sum() / free.sum().clamp(min=1.0)
 
     def on_train_start(self) -> None:

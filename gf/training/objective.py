@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["TrainingObjective", "masked_mean_per_sample"]
+__all__ = ["TrainingObjective", "free_coordinates", "masked_mean_per_sample"]
 
 
 class TrainingObjective(ABC):
@@ -33,14 +33,19 @@ class TrainingObjective(ABC):
         :class:`gf.sampling.ode.Known` already on ``x1``'s device (the module converts it)."""
 
 
-def masked_mean_per_sample(err: Tensor, known: Any = None, loss_mask: Tensor | None = None) -> Tensor:
-    """``(B,)``: each sample's mean of ``err`` over its coordinates not in ``known`` and in ``loss_mask`` (the
-    coordinates the CFM loss counts, :meth:`gf.module.GuidedFlowModule.regression_loss`)."""
+def free_coordinates(err: Tensor, known: Any = None, loss_mask: Tensor | None = None) -> Tensor:
+    """``err``'s shape, in its dtype: 1 where a coordinate counts in a loss (not in ``known``, in ``loss_mask``), else
+    0 -- the rule of the CFM loss (:meth:`gf.module.GuidedFlowModule.regression_loss`) and of every objective."""
     free = torch.ones((), dtype=torch.bool, device=err.device)
     if known is not None:
         free = free & ~known.mask
     if loss_mask is not None:
         free = free & loss_mask.to(device=err.device, dtype=torch.bool)
-    free = free.expand_as(err).to(err.dtype)
+    return free.expand_as(err).to(err.dtype)
+
+
+def masked_mean_per_sample(err: Tensor, known: Any = None, loss_mask: Tensor | None = None) -> Tensor:
+    """``(B,)``: each sample's mean of ``err`` over its :func:`free_coordinates`."""
+    free = free_coordinates(err, known, loss_mask)
     dims = tuple(range(1, err.ndim))
     return (err * free).sum(dims) / free.sum(dims).clamp(min=1.0)
