@@ -52,6 +52,7 @@ from gf.guidance import (Autoguided, batch_size_of, call_net, check_guide, count
 from gf.nonfinite import NonFiniteLossError, check_mode, combine_rank_messages, nonfinite_message
 from gf.paths import AffineGaussianPath, CondOTScheduler, Scheduler
 from gf.precision import check_precision, resolve_sample_precision, sampling_autocast
+from gf.guidance.parts import PartGuidance
 from gf.guidance.schedules import GuidanceSchedule, parse_guidance
 from gf.seeds import seed_torch, step_seed
 from gf.sampling.base import SamplingProblem, get_sampler
@@ -700,6 +701,9 @@ class GuidedFlowModule(LightningModule):
         model once per guide)."""
         if spec.guide is None:
             return spec.guidance
+        if isinstance(spec.guidance, PartGuidance):
+            raise ValueError(f"guidance {spec.guidance.spec!r} (one weight per condition part) cannot be combined with "
+                             "a guide (autoguidance): give a single weight with --guide-ckpt")
         guide = registered_guide(spec.guide)
         checked = self.__dict__.setdefault("_guides_checked", set())
         if spec.guide not in checked:

@@ -49,6 +49,7 @@ import torch
 from torch import Tensor, nn
 
 from gf.guidance.auto import Autoguided, autoguided_velocity
+from gf.guidance.parts import PartGuidance, part_guided_velocity
 from gf.guidance.schedules import GuidanceSchedule, weight_at
 
 __all__ = [
@@ -346,10 +347,13 @@ def guided_velocity(
     :func:`choose_batched` decides (``"auto"``; ``None``: the process default, see the module docstring).
 
     ``guidance`` an :class:`gf.guidance.auto.Autoguided` (a weight and a guide net) gives autoguidance instead,
-    ``(1 - w) guide(x | y) + w u(x | y)`` (:func:`gf.guidance.auto.autoguided_velocity`).
+    ``(1 - w) guide(x | y) + w u(x | y)`` (:func:`gf.guidance.auto.autoguided_velocity`); a
+    :class:`gf.guidance.parts.PartGuidance` one weight per condition part (:func:`gf.guidance.parts.part_guided_velocity`).
     """
     if isinstance(guidance, Autoguided):
         return autoguided_velocity(net, guidance.guide, t, x, cond, guidance.weight)
+    if isinstance(guidance, PartGuidance):
+        return part_guided_velocity(net, t, x, cond, guidance)
     guidance = weight_at(guidance, t)
     scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
     if cond is None or (scalar_w and float(guidance) == 0.0):
@@ -409,6 +413,8 @@ class GuidedField:
         net, cond = self.net, self.cond
         if isinstance(self.guidance, Autoguided):
             return autoguided_velocity(net, self.guidance.guide, t, x, cond, self.guidance.weight)
+        if isinstance(self.guidance, PartGuidance):
+            return part_guided_velocity(net, t, x, cond, self.guidance)
         guidance = weight_at(self.guidance, t)
         scalar_w = not (isinstance(guidance, Tensor) and guidance.ndim > 0)
         if cond is None or (scalar_w and float(guidance) == 0.0):

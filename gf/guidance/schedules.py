@@ -21,6 +21,7 @@ Specs as strings, for configs and the command line (:func:`parse_guidance`)::
     "interval:2.0:0.2:0.8"   IntervalGuidance(2.0, 0.2, 0.8)
     "linear:3.0:1.0"         LinearGuidance(3.0, 1.0)    (w = 3 at t = 0 down to w = 1 at t = 1)
     "linear:3.0:1.0:0.1:0.9" LinearGuidance(3.0, 1.0, 0.1, 0.9)
+    "parts:text=2:prompt=1.5" one weight per condition part (gf.guidance.parts.PartGuidance; not a w(t))
 
 **Range of w.** Any finite weight is accepted: ``w = 1`` is unguided, ``w = 0`` the unconditional field, ``w > 1``
 the paper's guidance (its experiments use ``w >= 1``), ``0 < w < 1`` interpolates towards the unconditional
@@ -38,6 +39,7 @@ import math
 import torch
 from torch import Tensor
 
+from gf.guidance.parts import PartGuidance, parse_part_guidance
 from gf.labels import exact_number
 
 __all__ = [
@@ -150,10 +152,11 @@ _KINDS = {"interval": (IntervalGuidance, (3,)), "linear": (LinearGuidance, (2, 4
 def parse_guidance(spec: "str | float | int | Tensor | GuidanceSchedule"):
     """A guidance given as a number, a per-sample tensor, a schedule, or a spec string (see the module doc).
 
-    Numbers and ``"2.0"`` come back as a ``float``; other strings as a :class:`GuidanceSchedule`. A NaN or
+    Numbers and ``"2.0"`` come back as a ``float``; ``"parts:..."`` as a :class:`gf.guidance.parts.PartGuidance`;
+    other strings as a :class:`GuidanceSchedule`. A NaN or
     infinite weight is a ``ValueError`` (any finite weight is accepted; see the module doc).
     """
-    if isinstance(spec, GuidanceSchedule):
+    if isinstance(spec, (GuidanceSchedule, PartGuidance)):
         return spec
     if isinstance(spec, Tensor):
         if spec.is_floating_point() and not bool(torch.isfinite(spec).all()):
@@ -171,10 +174,12 @@ def parse_guidance(spec: "str | float | int | Tensor | GuidanceSchedule"):
     else:
         return _finite(value, f"guidance weight {spec!r}")
     kind, *fields = text.split(":")
+    if kind == "parts":  # one weight per condition part (gf.guidance.parts)
+        return parse_part_guidance(fields, text)
     if kind not in _KINDS:
         raise ValueError(
             f"guidance {spec!r}: expected a number or one of 'interval:W:T_LO:T_HI', 'linear:W_START:W_END"
-            "[:T_START:T_END]'"
+            "[:T_START:T_END]', 'parts:PART=W[:PART=W...]'"
         )
     cls, arities = _KINDS[kind]
     if len(fields) not in arities:
@@ -194,6 +199,8 @@ def guidance_label(guidance) -> "float | str":
     if isinstance(guidance, ConstantGuidance):
         return float(guidance.w)
     if isinstance(guidance, GuidanceSchedule):
+        return guidance.spec
+    if isinstance(guidance, PartGuidance):
         return guidance.spec
     if isinstance(guidance, Tensor) and guidance.ndim > 0:
         return "per-sample"
