@@ -300,6 +300,10 @@ class GuidedFlowModule(LightningModule):
                 self.sampling = self.sampling.replace(solver=objective.default_solver, steps=given.get("steps") or 1)
                 self._fixed_steps = self.sampling.steps
         self.objective = objective
+        try:
+            self._check_solver_fits(self.sampling.solver)
+        except ValueError as e:
+            raise ValueError(f"{type(self).__name__} sampling.solver: {e}") from None
         self.p_uncond = float(p_uncond)
         self.optimizer_factory = _detached_factory(optimizer)
         self.lr_scheduler_factory = _detached_factory(lr_scheduler)
@@ -674,9 +678,23 @@ class GuidedFlowModule(LightningModule):
         if get_sampler(target).stages is not None and given.get("steps", spec.steps) is None:
             given["steps"] = self._fixed_steps  # from an adaptive default to a fixed-step solver: the module's steps
         spec = spec.replace(**given) if given else spec
+        self._check_solver_fits(spec.solver)
         if spec.precision == "auto":
             spec = spec.replace(precision=resolve_sample_precision("auto", self._param_device()))
         return spec
+
+    def _check_solver_fits(self, solver: str) -> None:
+        """Refuse a sampler that cannot sample this model: one its objective does not list
+        (``TrainingObjective.solvers``), or one made for another objective's models (``Sampler.for_objective``)."""
+        cls, obj = get_sampler(solver), self.objective
+        trained = type(obj).__name__ if obj is not None else "the CFM loss"
+        allowed = getattr(obj, "solvers", None)
+        if allowed is not None and cls.name not in allowed:
+            raise ValueError(f"solver {solver!r} cannot sample a {type(self).__name__} trained with {trained}: it "
+                             f"samples with solver {', '.join(allowed)}")
+        if cls.for_objective is not None and trained != cls.for_objective:
+            raise ValueError(f"solver {solver!r} samples models trained with {cls.for_objective}; this "
+                             f"{type(self).__name__} was trained with {trained}")
 
     def velocity(self, t: Tensor, x: Tensor, cond: Any, guidance: float | Tensor) -> Tensor:
         """The guided velocity ``(1 - w) u(x) + w u(x | y)`` (one batched forward); with an

@@ -90,11 +90,6 @@ def test_sampler_is_one_guided_evaluation_at_zero_that_ignores_the_noise():
     torch.testing.assert_close(k[:, 0], (net.A[y] + x @ net.B.T)[:, 0].detach())
 
 
-def test_a_config_that_names_its_sampler_keeps_it():
-    m = _module(_Table(), sampling={"solver": "euler", "steps": 4})
-    assert m.default_spec().solver == "euler" and m.default_spec().steps == 4
-
-
 def test_it_learns_the_conditional_means():
     """Two classes with means (1, -1) and (-2, 0.5), unit noise: the trained regressor predicts the class means and,
     for the null condition, the mixture's mean (equal classes: (-0.5, -0.25))."""
@@ -123,3 +118,17 @@ def test_the_sampler_ignores_steps_and_counts_one():
     m = _module(_Table())
     m.sample(cond=torch.tensor([0]), spec=SampleSpec(solver="regress", steps=8))
     assert m.last_nfe == 1
+
+
+def test_a_regressor_refuses_other_samplers_and_other_models_refuse_regress():
+    m = _module(_Table())
+    with pytest.raises(ValueError, match="solver 'euler' cannot sample.*RegressionObjective.*samples with solver regress"):
+        m.sample(cond=torch.tensor([0]), solver="euler")
+    flow = GuidedFlowModule(net=_Table(), p_uncond=0.0, data_shape=(3,))
+    with pytest.raises(ValueError, match="solver 'regress' samples models trained with RegressionObjective.*CFM loss"):
+        flow.sample(cond=torch.tensor([0]), solver="regress")
+
+
+def test_a_regressor_config_that_names_another_sampler_is_refused_when_built():
+    with pytest.raises(ValueError, match="sampling.solver: solver 'euler' cannot sample"):
+        _module(_Table(), sampling={"solver": "euler", "steps": 4})

@@ -175,6 +175,8 @@ class Sampler(ABC):
     stages: ClassVar[int | None] = 1
     kind: ClassVar[str] = "ode"
     Options: ClassVar[type] = NoOptions
+    #: the training objective (class name) whose models alone this sampler samples; ``None``: any model
+    for_objective: ClassVar[str | None] = None
 
     def __init__(self, options: SamplerOptions | None = None, /, **values: Any) -> None:
         if options is None:

@@ -26,6 +26,7 @@ class RegressSampler(Sampler):
     description = "a regressor's prediction u(0, 0 | y) (gf.training.regression.RegressionObjective; 1 NFE, no noise)"
     stages = 1
     kind = "ode"
+    for_objective = "RegressionObjective"
 
     def sample(self, problem: SamplingProblem) -> ODESolution:
         x0 = problem.x0

@@ -22,6 +22,8 @@ class TrainingObjective(ABC):
 
     #: the sampler a model trained with this objective samples with when its config names none
     default_solver: str | None = None
+    #: the samplers a model trained with this objective can sample with (``None``: any)
+    solvers: tuple[str, ...] | None = None
 
     def check_module(self, module: Any) -> None:
         """Refuse a module this objective cannot train (a ``ValueError`` naming the module and the fix)."""

@@ -29,6 +29,7 @@ class RegressionObjective(TrainingObjective):
     """Mean squared error of ``net(0, 0 | y)`` to ``x1`` (module docstring); samples with ``solver: regress``."""
 
     default_solver = "regress"
+    solvers = ("regress",)
 
     def __repr__(self) -> str:
         return "RegressionObjective()"
