@@ -147,8 +147,8 @@ class MeanFlowObjective(TrainingObjective):
 
         v = ps.dx_t
         if self.omega != 1.0 and cond is not None:  # v~ = omega v + (1 - omega) u(x_t, t, t | null) where kept
-            with torch.no_grad():
-                u_null = net(t, x_t, None)
+            with torch.no_grad():  # the null condition with the batch's own structure (e.g. its padding mask)
+                u_null = net(t, x_t, cond, null_mask=torch.ones(b, dtype=torch.bool, device=x1.device))
             guided = torch.lerp(u_null, v, self.omega)
             v = torch.where(_bcast(null_mask, v), v, guided)
         if known is not None:  # held coordinates do not move

@@ -6,13 +6,28 @@ normalized log-mels ``x1`` (B, T, M) with frame-aligned phones::
     m ~ a contiguous span of 70-100% of each sample's valid frames (all of them with probability p_text_only)
     context = x1 * (1 - m)                                   (the audio the model may see)
     b ~ Bernoulli(p_uncond) per sample: phones and context both replaced by the null condition
+    b_text ~ Bernoulli(p_drop_text), b_prompt ~ Bernoulli(p_drop_prompt) per sample, independently (default 0):
+        the text alone (cond["drop_text"]) or the context alone (cond["drop_prompt"]) dropped, on top of b
     loss = CFM loss of e:cfm_loss on the frames in m only    (GuidedFlowModule.loss with loss_mask=m)
          + duration_weight * L1(log(1 + d_hat), log(1 + d)) on a masked span of phones (DurationPredictor)
+         + prior_weight * mean_{valid frames} ||mu - x1||^2 / M   (only with a net built with prior: true)
+
+**Prior** (Grad-TTS, Matcha-TTS; the net's ``prior: true``): ``mu = net.prior_mel(cond)`` (B, T, M) is the
+text's predicted mel mean, regressed on the mel over all valid frames and given to the flow net as an input.
+With ``prior_source: true`` the flow moves the residual ``z = x1 - sg(mu)`` instead of ``x1``: its path is
+``z_t = alpha_t z + sigma_t eps``, i.e. ``x_t = mu + z_t``; on FM-OT ``x_t = mu + t (x1 - mu) + (1 - t) eps``, a
+flow from the source ``N(mu, I)`` to the data. ``mu`` does not depend on ``t``, so ``dx_t = dz_t`` and the
+velocity is unchanged: the net regresses the same target, and every sampler (ODE solvers, the ancestral/path
+samplers, MeanFlow's jumps) runs unchanged on ``z`` from ``N(0, I)``; :meth:`TTSFlowModule.synthesize` adds
+``mu`` back (``sample`` alone returns ``z``). The context in the condition stays the real mel. The null half of
+the guided field sees no text and ``mu = 0``, so guidance acts on the residual's distribution.
 
 Sampling: the guided field ``(1 - w) u(x | null) + w u(x | phones, context)`` (``w = 1``: unguided) from
 ``x0 ~ N(0, I)`` at ``t = 0`` to ``t = 1``, one batched forward per evaluation. Continuation: the context is the
 prompt's mel and zeros after it; the phones are the prompt's aligned phones followed by the text's phones with
-predicted durations. Text-only: no context at all (a fully masked context, as with ``p_text_only``).
+predicted durations. Text-only: no context at all (a fully masked context, as with ``p_text_only``). A net that
+:attr:`~gf.nets.voicebox.VoiceboxNet.needs_phone_sequence` (a text encoder, phone position or prior) also gets the
+phone sequence ``phone_ids``, its ``durations`` and ``phone_mask`` (B, P) in the condition.
 
 The data module's :meth:`datamodules.mel.MelDataModule.metadata` (mel front-end, phone vocabulary, normalization
 statistics, speakers) is its state, which Lightning saves in every checkpoint and the module reads back as
@@ -94,8 +109,16 @@ class TTSFlowModule(GuidedFlowModule):
     """Zero-shot TTS as a guided flow: :class:`gf.nets.voicebox.VoiceboxNet` plus a :class:`DurationPredictor`.
 
     Args:
-        net: the mel net (``VoiceboxNet``), called with ``cond = {"phones", "context", "frame_mask"}``.
+        net: the mel net (``VoiceboxNet``), called with ``cond = {"phones", "context", "frame_mask"}``, plus
+            ``"phone_ids"``, ``"durations"`` and ``"phone_mask"`` when it ``needs_phone_sequence``.
         p_uncond: per-sample probability of dropping phones and context together (Voicebox: 0.2).
+        p_drop_text, p_drop_prompt: per-sample probabilities, independent of each other and of ``p_uncond``, of
+            dropping the text alone / the context alone (``cond["drop_text"]`` / ``cond["drop_prompt"]``), so that
+            each part can be guided separately; 0 (default): no such draw.
+        prior_weight: the weight of the prior's loss ``mean ||mu - x1||^2`` over the valid frames (a net built with
+            ``prior: true``; logged as ``train/prior_loss``, ``val/prior_loss``).
+        prior_source: flow on the residual ``x1 - sg(mu)``, i.e. from ``N(mu, I)`` (module docstring); needs the net's
+            ``prior: true``.
         p_text_only: per-sample probability of masking every frame (no context, text only), so that text-only
             synthesis is in the training distribution.
         mask_fraction: the masked span covers ``U(mask_fraction)`` of the frames (Voicebox: 70-100%).
@@ -133,6 +156,10 @@ class TTSFlowModule(GuidedFlowModule):
         train_time: str = "uniform",
         loss_weighting: str = "none",
         objective: TrainingObjective | None = None,
+        p_drop_text: float = 0.0,
+        p_drop_prompt: float = 0.0,
+        prior_weight: float = 1.0,
+        prior_source: bool = False,
     ) -> None:
         super().__init__(net=net, scheduler=scheduler, p_uncond=p_uncond, optimizer=optimizer,
                          lr_scheduler=lr_scheduler, data_shape=data_shape, sampling=sampling, nonfinite=nonfinite,
@@ -148,6 +175,40 @@ class TTSFlowModule(GuidedFlowModule):
                                           num_heads=duration_heads, dropout=duration_dropout)
         self.duration_weight = float(duration_weight)
         self.num_phones = num_phones
+        self.p_drop = self._check_part_dropout(net, {"text": p_drop_text, "prompt": p_drop_prompt})
+        self.prior_weight, self.prior_source = self._check_prior(net, prior_weight, prior_source)
+
+    @staticmethod
+    def _check_part_dropout(net: nn.Module, probs: dict[str, float]) -> dict[str, float]:
+        """``{part: p}`` of the parts dropped with ``p > 0``; each ``p`` in [0, 1] and a part the net can drop."""
+        out = {}
+        for part, p in probs.items():
+            if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
+                raise ValueError(f"p_drop_{part} must be a probability in [0, 1] (per sample, of dropping the "
+                                 f"{part} alone), got {p!r}")
+            if p > 0:
+                if part not in getattr(net, "condition_parts", ()):
+                    raise ValueError(f"p_drop_{part}={p} needs a net whose condition has the part {part!r} "
+                                     f"(condition_parts); {type(net).__name__} has "
+                                     f"{list(getattr(net, 'condition_parts', ()))}")
+                out[part] = float(p)
+        return out
+
+    @staticmethod
+    def _check_prior(net: nn.Module, weight: float, source: bool) -> tuple[float, bool]:
+        """``(prior_weight, prior_source)`` checked: a finite weight >= 0; ``prior_source`` only with a prior net."""
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0.0 <= weight < float("inf"):
+            raise ValueError(f"prior_weight must be a finite number >= 0 (the weight of the prior's mel loss), got "
+                             f"{weight!r}")
+        if source and not getattr(net, "prior", False):
+            raise ValueError("prior_source: true flows from the prior's mean mu, but the net has no prior: set "
+                             "model.init_args.net.init_args.prior: true (or prior_source: false)")
+        return float(weight), bool(source)
+
+    @property
+    def has_prior(self) -> bool:
+        """Whether the net predicts a prior mel mean (``VoiceboxNet(prior=True)``)."""
+        return bool(getattr(self.net, "prior", False))
 
     # --- metadata -------------------------------------------------------------------------------------------------
     @property
@@ -212,43 +273,91 @@ class TTSFlowModule(GuidedFlowModule):
         if self.data_shape is None:
             self.data_shape = (int(x1.shape[-1]),)  # mel bins; the number of frames varies
 
-    def tts_losses(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-        """(flow loss on the masked frames, duration loss) on a batch of :class:`datamodules.mel.MelDataModule`."""
+    def tts_condition(self, batch: dict[str, Any], context: Tensor) -> dict[str, Any]:
+        """The net's condition for a batch with the given ``context``; the phone sequence only for a net that
+        ``needs_phone_sequence`` (an older net's condition is unchanged)."""
+        cond = {"phones": batch["phones"], "context": context, "frame_mask": batch["frame_mask"]}
+        if getattr(self.net, "needs_phone_sequence", False):
+            cond.update(phone_ids=batch["phone_ids"], durations=batch["durations"], phone_mask=batch["phone_mask"])
+        return cond
+
+    def draw_part_dropout(self, cond: dict[str, Any], generator: torch.Generator | None = None) -> dict[str, Any]:
+        """``cond`` with ``drop_<part>`` ~ Bernoulli(``p_drop_<part>``) per sample for each part with ``p > 0``
+        (no draw, and ``cond`` itself, when there is none)."""
+        if not self.p_drop:
+            return cond
+        b, dev = cond["phones"].shape[0], cond["phones"].device
+        cond = dict(cond)
+        for part, p in self.p_drop.items():  # text first, then prompt: a fixed order of draws
+            cond[f"drop_{part}"] = torch.rand(b, device=dev, generator=generator) < p
+        return cond
+
+    def prior_loss(self, mu: Tensor, x1: Tensor, frame_mask: Tensor) -> Tensor:
+        """``mean ||mu - x1||^2`` over the valid frames and mel bins (Grad-TTS's prior loss, every valid frame)."""
+        valid = frame_mask[..., None].to(x1.dtype)
+        err = torch.where(frame_mask[..., None], (mu - x1) ** 2, torch.zeros((), dtype=x1.dtype, device=x1.device))
+        return err.sum() / (valid.sum() * x1.shape[-1]).clamp(min=1.0)
+
+    def tts_loss_terms(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """The losses of a batch of :class:`datamodules.mel.MelDataModule`: ``flow`` (on the masked frames),
+        ``duration`` and, with a prior net, ``prior`` (module docstring)."""
         x1, fm = batch["x"], batch["frame_mask"]
         span = draw_frame_spans(batch["lengths"], x1.shape[1], self.mask_fraction, self.p_text_only, generator)
         span = span & fm
         context = x1 * (~span).unsqueeze(-1).to(x1.dtype)
-        cond = {"phones": batch["phones"], "context": context, "frame_mask": fm}
-        flow = self.loss(x1, cond, generator=generator, loss_mask=span.unsqueeze(-1))
-        dur = self.duration.loss(batch["phone_ids"], batch["durations"], batch["phone_mask"], generator=generator)
-        return flow, dur
+        cond = self.draw_part_dropout(self.tts_condition(batch, context), generator)
+        terms: dict[str, Tensor] = {}
+        target = x1
+        if self.has_prior:
+            mu = self.net.prior_mel(cond)
+            terms["prior"] = self.prior_loss(mu, x1, fm)
+            if self.prior_source:  # the flow moves the residual z = x1 - sg(mu); the context stays the mel
+                target = x1 - mu.detach()
+        terms["flow"] = self.loss(target, cond, generator=generator, loss_mask=span.unsqueeze(-1))
+        terms["duration"] = self.duration.loss(batch["phone_ids"], batch["durations"], batch["phone_mask"],
+                                               generator=generator)
+        return terms
+
+    def tts_losses(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """(flow loss on the masked frames, duration loss) of :meth:`tts_loss_terms` (the prior's is there)."""
+        terms = self.tts_loss_terms(batch, generator)
+        return terms["flow"], terms["duration"]
+
+    def total_loss(self, terms: dict[str, Tensor]) -> Tensor:
+        """``flow + duration_weight * duration (+ prior_weight * prior)``: the training objective."""
+        loss = terms["flow"] + self.duration_weight * terms["duration"]
+        if "prior" in terms:
+            loss = loss + self.prior_weight * terms["prior"]
+        return loss
 
     def training_step(self, batch: Any, batch_idx: int) -> Tensor | None:
         self._record_shape(batch["x"])
-        flow, dur = self.tts_losses(batch)
-        loss = self.guard_loss(flow + self.duration_weight * dur, batch, batch_idx)  # non-finite: error or skip
+        terms = self.tts_loss_terms(batch)
+        loss = self.guard_loss(self.total_loss(terms), batch, batch_idx)  # non-finite: error or skip
         if not self.skipping_step:
             b = batch["x"].shape[0]
-            self.log("train/loss", flow, prog_bar=True, batch_size=b)
-            self.log("train/duration_loss", dur, prog_bar=True, batch_size=b)
+            self.log("train/loss", terms["flow"], prog_bar=True, batch_size=b)
+            self.log("train/duration_loss", terms["duration"], prog_bar=True, batch_size=b)
+            if "prior" in terms:
+                self.log("train/prior_loss", terms["prior"], batch_size=b)
         return loss
 
-    def _eval_losses(self, batch: Any, batch_idx: int) -> tuple[Tensor, Tensor, int]:
+    def _eval_losses(self, batch: Any, batch_idx: int) -> tuple[dict[str, Tensor], int]:
         g = torch.Generator(device=batch["x"].device).manual_seed(1234 + batch_idx)
-        flow, dur = self.tts_losses(batch, generator=g)
-        return flow, dur, batch["x"].shape[0]
+        return self.tts_loss_terms(batch, generator=g), batch["x"].shape[0]
+
+    def _log_eval(self, stage: str, terms: dict[str, Tensor], b: int) -> Tensor:
+        self.log(f"{stage}/loss", terms["flow"], prog_bar=stage == "val", batch_size=b, sync_dist=True)
+        self.log(f"{stage}/duration_loss", terms["duration"], batch_size=b, sync_dist=True)
+        if "prior" in terms:
+            self.log(f"{stage}/prior_loss", terms["prior"], batch_size=b, sync_dist=True)
+        return terms["flow"]
 
     def validation_step(self, batch: Any, batch_idx: int) -> Tensor:
-        flow, dur, b = self._eval_losses(batch, batch_idx)
-        self.log("val/loss", flow, prog_bar=True, batch_size=b, sync_dist=True)
-        self.log("val/duration_loss", dur, batch_size=b, sync_dist=True)
-        return flow
+        return self._log_eval("val", *self._eval_losses(batch, batch_idx))
 
     def test_step(self, batch: Any, batch_idx: int) -> Tensor:
-        flow, dur, b = self._eval_losses(batch, batch_idx)
-        self.log("test/loss", flow, batch_size=b, sync_dist=True)
-        self.log("test/duration_loss", dur, batch_size=b, sync_dist=True)
-        return flow
+        return self._log_eval("test", *self._eval_losses(batch, batch_idx))
 
     def predict_step(self, batch: Any, batch_idx: int) -> dict[str, Any]:
         """Text-only synthesis of a batch's phone sequences (durations predicted), with the module's ``sampling``."""
@@ -310,7 +419,8 @@ class TTSFlowModule(GuidedFlowModule):
                    spec=None) -> SynthesisOutput:
         """Mels for ``phone_ids`` (one list of text phone ids per utterance), continuing ``prompts`` where given.
 
-        Durations are predicted unless ``durations`` (of the full sequences, prompt phones first) are given.
+        With ``prior_source`` the flow samples the residual ``z`` from ``N(0, noise_std^2 I)`` and the mel is
+        ``mu + z`` (module docstring). Durations are predicted unless ``durations`` (of the full sequences, prompt phones first) are given.
         ``spec`` (a :class:`gf.evaluation.SampleSpec`; default :meth:`default_spec`) says how to sample; ``guidance``,
         ``steps``, ``solver`` and ``noise_std`` replace its fields. The noise (starting and injected) comes from
         ``generator``. Returns normalized mels of whole utterances (prompt frames first, copied from the prompt).
@@ -345,6 +455,8 @@ class TTSFlowModule(GuidedFlowModule):
                 context[b, :tp] = pr.mel.to(device=dev, dtype=dt)
             prompt_frames.append(tp)
         cond = {"phones": phones, "context": context, "frame_mask": fm}
+        if getattr(self.net, "needs_phone_sequence", False):
+            cond.update(self._sequence_condition(full, durations, dev))
         g_dev = generator.device if generator is not None else dev
         x0 = spec.noise_std * torch.randn((B, T, M), device=g_dev, dtype=dt, generator=generator).to(dev)
         gen = generator
@@ -352,6 +464,8 @@ class TTSFlowModule(GuidedFlowModule):
             seed = int(torch.randint(0, 2**62, (1,), generator=generator))  # by the caller's generator
             gen = torch.Generator(device=x0.device).manual_seed(seed)
         x = self.sample(cond=cond, spec=spec, x0=x0, generator=gen)
+        if self.prior_source:  # the flow sampled the residual z = x1 - mu
+            x = x + self.net.prior_mel(cond).to(x.dtype)
         mels = []
         for b in range(B):
             m = x[b, :lengths[b]].clone()
@@ -361,3 +475,15 @@ class TTSFlowModule(GuidedFlowModule):
         seconds = time.perf_counter() - start
         return SynthesisOutput(mels=mels, prompt_frames=prompt_frames, durations=[list(map(int, d)) for d in durations],
                                nfe=int(self.last_nfe or 0), seconds=seconds)
+
+    @staticmethod
+    def _sequence_condition(full: list[list[int]], durations: list[list[int]], dev) -> dict[str, Tensor]:
+        """``phone_ids``, ``durations`` and ``phone_mask`` (B, P) of the full sequences (prompt phones first)."""
+        P = max(max((len(f) for f in full), default=0), 1)
+        ids = torch.zeros(len(full), P, dtype=torch.long, device=dev)
+        dur = torch.zeros_like(ids)
+        for b, (f, d) in enumerate(zip(full, durations)):
+            ids[b, :len(f)] = torch.tensor(f, dtype=torch.long)
+            dur[b, :len(d)] = torch.tensor([int(v) for v in d], dtype=torch.long)
+        mask = torch.arange(P, device=dev)[None, :] < torch.tensor([len(f) for f in full], device=dev)[:, None]
+        return {"phone_ids": ids, "durations": dur, "phone_mask": mask}
