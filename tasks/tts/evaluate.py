@@ -9,14 +9,29 @@ For each guidance weight ``w`` (``w = 1``: unguided) and mode it synthesises hel
   scored, against the words after the cut.
 * ``text-only``: no prompt; the whole text is spoken (durations from the duration model in both modes).
 
+Where the error comes from (each a column of the rows and part of their key where it is an option):
+
+* ``--durations predicted,reference``: ``reference`` synthesises with the utterance's own aligned durations (the
+  manifest's phone alignment through :func:`datamodules.mel.align_to_frames`, as the ground truth): the gap to
+  ``predicted`` is the duration model's share of the WER. Refused with ``--texts`` (no alignment).
+* continuation: ``wer_first`` / ``wer_rest``, the corpus error rate on the first ``--first-words`` reference words
+  after the prompt and on the others (a word alignment, :mod:`tasks.tts.analysis`), with ``floor_first`` /
+  ``floor_rest`` of the ground truth; ``boundary_jump``, the mean level jump at the prompt's end relative to the
+  usual frame-to-frame change of the generated part (1.0: none), with ``floor_boundary_jump`` of the ground truth.
+* ``--prompt-source same,other``: ``other`` cuts the prompt from the next utterance of the same speaker (manifest
+  order, wrapping) and speaks and scores the whole utterance after it (Voicebox's zero-shot setting); utterances of
+  a speaker with no other utterance are left out with the reason. Its floor is the whole utterance's ground truth.
+
 Every row carries the **floor**: the same utterances' ground-truth mels through the same vocoder and ASR (and
 ``floor_raw``: the ground-truth audio with no vocoder). Also per row: NFE, the real-time factor (synthesis seconds
 / generated audio seconds) without and with the vocoder, and, for continuation, the speaker similarity of the
 generated continuation to its own prompt versus another held-out speaker's prompt (:mod:`tasks.tts.similarity`),
 with the ground truth's as reference. Results per mode (default ``--out``: ``RUN/eval/tts``): a
 :class:`gf.evaluation.ResultTable` ``{out}_{mode}.csv``/``.json`` written after every weight (``--resume``), every
-utterance as ``{out}_{mode}_audio/{setting}/{i:04d}.wav`` with ``.txt`` (text, reference, transcript),
-``{out}_{mode}_mels.png`` and, for continuation, ``{out}_{mode}_similarity.png``. Progress bars follow the
+utterance as ``{out}_{mode}_audio/{setting}/{i:04d}.wav`` with ``.txt`` (text, reference, transcript; in
+continuation its errors on the first words and the rest and its boundary jump; ``{setting}`` starts with
+``durations-reference_`` / ``prompt-other_`` for those groups), ``{out}_{mode}_mels.png`` and, for continuation,
+``{out}_{mode}_similarity.png`` (``_similarity_{group}.png`` for the other groups). Progress bars follow the
 ground-truth pass, the synthesis and the scoring.
 
 Under ``torchrun`` the utterance batches (``--batch-size``; synthesis, vocoder, ASR) are split across the ranks and
@@ -32,7 +47,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -44,12 +59,15 @@ from gf.evaluation.sweep import load_module, resolve_checkpoint
 from gf.evaluation.task import Cell, EvaluationTask, file_sha256
 from gf.seeds import eval_seed, generator
 
-__all__ = ["TTSTask", "EvalItem", "build_items", "prompt_cut"]
+__all__ = ["TTSTask", "EvalItem", "build_items", "prompt_cut", "prompt_partner"]
 
 MODES = ("continuation", "text-only")
 #: the columns a finished evaluation prints (one row per mode x setting)
-_SUMMARY_COLUMNS = ["mode", "w", "solver", "nfe", "time_grid", "temperature", "wer", "floor", "floor_raw", "n", "rtf",
-                    "rtf_vocoder", "sim_prompt", "sim_other", "reused"]
+#: the error split's settings at their defaults: written in every row, keyed only when they differ from these
+_SPLIT_DEFAULTS = {"durations": "predicted", "prompt_source": "same", "first_words": 3}
+_SUMMARY_COLUMNS = ["mode", "durations", "prompt_source", "w", "solver", "nfe", "time_grid", "temperature", "wer",
+                    "floor", "floor_raw", "wer_first", "floor_first", "wer_rest", "floor_rest", "boundary_jump",
+                    "floor_boundary_jump", "n", "rtf", "rtf_vocoder", "sim_prompt", "sim_other", "reused"]
 
 
 @dataclass
@@ -65,6 +83,12 @@ class EvalItem:
     gt_audio: str | None = None   # ground-truth wav (None for --texts)
     gt_start_frame: int = 0   # where the scored part of the ground truth starts (the prompt's end)
     voice: str = ""           # the speaker's voice (the "voice" field, else the speaker id): similarity baseline
+    durations: list[int] | None = None  # the reference durations of the full sequence (prompt phones first)
+    utterance_id: str | None = None     # the manifest utterance spoken (None for --texts)
+
+
+PROMPT_SOURCES = ("same", "other")
+DURATIONS = ("predicted", "reference")
 
 
 def prompt_cut(words: list[tuple[str, float, float]], seconds: float) -> int:
@@ -82,15 +106,68 @@ def _frames_of(utt, frontend) -> tuple[torch.Tensor, list[int]]:
     return mel, [int(d) for d in dur]
 
 
-def build_items(module, utts: list, mode: str, prompt_seconds: float, texts: list[str] | None = None,
-                phonemize=None) -> tuple[list[EvalItem], list[str]]:
-    """The evaluation items of ``mode`` and the reasons utterances were left out (reported, never silent)."""
+def _cut(module, utt, prompt_seconds: float, words_after: bool = True, phones_after: bool = True):
+    """The prompt of ``utt``: its words that end by ``prompt_seconds`` (at a word boundary), with their phones'
+    aligned durations. Returns ``(prompt, k words, j phones, all durations)``, or the reason there is none (a str).
+    ``words_after`` / ``phones_after``: words / phones of ``utt`` must be left after the prompt (a prompt from
+    another utterance leaves nothing of its own to speak, so it may be the whole utterance)."""
     from tasks.tts.module import Prompt
 
-    fe = module.frontend
+    if not utt.words:
+        return f"{utt.id}: no word alignment (a prompt needs 'words' in the manifest)"
+    k = prompt_cut(utt.words, prompt_seconds)
+    if k == 0 or (words_after and k >= len(utt.words)):
+        return (f"{utt.id}: no word boundary leaves both a prompt <= {prompt_seconds} s and words after it"
+                if words_after else f"{utt.id}: no word ends within the prompt's {prompt_seconds} s")
+    cut_s = utt.words[k - 1][2]
+    mel, dur = _frames_of(utt, module.frontend)
+    bounds = np.cumsum([0] + dur)
+    # the first phone that starts at or after the word boundary: eSpeak's word events (and so word
+    # boundaries) come up to ~60 ms before the word's first phone, so the nearest boundary can be one phone early
+    j = next((i for i, (_, start, _) in enumerate(utt.phones) if start >= cut_s - 1e-4), len(utt.phones))
+    if j == 0 or (phones_after and j >= len(dur)) or bounds[j] == 0:
+        return f"{utt.id}: the prompt cut at {cut_s:.2f} s is not inside the phone alignment"
+    tp = int(bounds[j])
+    ids = module.phone_ids([p for p, _, _ in utt.phones[:j]])
+    return Prompt(mel=module.normalize(mel[:tp]), phone_ids=ids, durations=dur[:j]), k, j, dur
+
+
+def prompt_partner(utt, pool: list) -> Any | None:
+    """The utterance whose prompt ``utt`` is spoken after with ``--prompt-source other``: the next utterance of the
+    same speaker in ``pool`` (manifest order), wrapping; ``None`` when the speaker has no other one."""
+    mine = [u for u in pool if u.speaker == utt.speaker]
+    ids = [u.id for u in mine]
+    if utt.id not in ids:
+        return next((u for u in mine if u.id != utt.id), None)
+    at = ids.index(utt.id)
+    partner = mine[(at + 1) % len(mine)]
+    return None if partner.id == utt.id else partner
+
+
+def build_items(module, utts: list, mode: str, prompt_seconds: float, texts: list[str] | None = None,
+                phonemize=None, reference_durations: bool = False, prompt_source: str = "same",
+                pool: list | None = None) -> tuple[list[EvalItem], list[str]]:
+    """The evaluation items of ``mode`` and the reasons utterances were left out (reported, never silent).
+
+    ``reference_durations``: every item carries the utterance's own aligned durations (:func:`align_to_frames` of the
+    manifest's phones, as the ground truth uses), of the full sequence: in continuation the prompt's followed by the
+    remaining phones', in text-only all of the utterance's. ``prompt_source="other"`` (continuation): the prompt is
+    cut from the next utterance of the same speaker in ``pool`` (default ``utts``; :func:`prompt_partner`) and the
+    whole utterance is spoken after it and scored (Voicebox's zero-shot setting).
+    """
+    if prompt_source not in PROMPT_SOURCES:
+        raise ValueError(f"--prompt-source must be among {PROMPT_SOURCES}, got {prompt_source!r}")
+    if texts is not None and reference_durations:
+        raise ValueError("--durations reference needs the utterances' own phone alignments, and --texts sentences "
+                         "have none: use --durations predicted with --texts")
+    if texts is not None and prompt_source == "other" and mode == "continuation":
+        raise ValueError("--prompt-source other speaks a split utterance after another one's prompt; --texts "
+                         "sentences are spoken after a prompt of another sentence already: use --prompt-source same "
+                         "with --texts")
     items, skipped = [], []
     if texts is not None and phonemize is None:
         from tasks.tts.espeak import phonemize
+    pool = utts if pool is None else pool
     n = len(texts) if texts is not None else len(utts)
     for i in range(n):
         utt = utts[i % len(utts)]
@@ -98,34 +175,38 @@ def build_items(module, utts: list, mode: str, prompt_seconds: float, texts: lis
             if texts is not None:
                 items.append(EvalItem(i, utt.speaker, texts[i], phonemize(texts[i])))
             else:
-                items.append(EvalItem(i, utt.speaker, utt.text, [p for p, _, _ in utt.phones], gt_audio=utt.audio))
+                dur = _frames_of(utt, module.frontend)[1] if reference_durations else None
+                items.append(EvalItem(i, utt.speaker, utt.text, [p for p, _, _ in utt.phones], gt_audio=utt.audio,
+                                      durations=dur, utterance_id=utt.id))
             continue
-        if not utt.words:
-            skipped.append(f"{utt.id}: no word alignment (continuation needs 'words' in the manifest)")
+        if prompt_source == "other":
+            partner = prompt_partner(utt, pool)
+            if partner is None:
+                skipped.append(f"{utt.id}: speaker {utt.speaker} has no other utterance in the split to take a "
+                               "prompt from (--prompt-source other)")
+                continue
+            cut = _cut(module, partner, prompt_seconds, words_after=False, phones_after=False)
+            if isinstance(cut, str):
+                skipped.append(f"{utt.id}: its prompt utterance {cut} (--prompt-source other)")
+                continue
+            prompt = cut[0]
+            dur = prompt.durations + _frames_of(utt, module.frontend)[1] if reference_durations else None
+            items.append(EvalItem(i, utt.speaker, utt.text, [p for p, _, _ in utt.phones], prompt, partner.id,
+                                  gt_audio=utt.audio, gt_start_frame=0, durations=dur, utterance_id=utt.id))
             continue
-        k = prompt_cut(utt.words, prompt_seconds)
-        if k == 0 or (texts is None and k >= len(utt.words)):
-            skipped.append(f"{utt.id}: no word boundary leaves both a prompt <= {prompt_seconds} s and words after it")
+        cut = _cut(module, utt, prompt_seconds, words_after=texts is None)
+        if isinstance(cut, str):
+            skipped.append(cut)
             continue
-        cut_s = utt.words[k - 1][2]
-        mel, dur = _frames_of(utt, fe)
-        bounds = np.cumsum([0] + dur)
-        # the first phone that starts at or after the word boundary: eSpeak's word events (and so word
-        # boundaries) come up to ~60 ms before the word's first phone, so the nearest boundary can be one phone early
-        j = next((i for i, (_, start, _) in enumerate(utt.phones) if start >= cut_s - 1e-4), len(utt.phones))
-        if j == 0 or j >= len(dur) or bounds[j] == 0:
-            skipped.append(f"{utt.id}: the prompt cut at {cut_s:.2f} s is not inside the phone alignment")
-            continue
-        tp = int(bounds[j])
-        ids = module.phone_ids([p for p, _, _ in utt.phones[:j]])
-        prompt = Prompt(mel=module.normalize(mel[:tp]), phone_ids=ids, durations=dur[:j])
+        prompt, k, j, dur = cut
         if texts is not None:
             items.append(EvalItem(i, utt.speaker, texts[i], phonemize(texts[i]), prompt, utt.id))
         else:
             rest = " ".join(w for w, _, _ in utt.words[k:])
             items.append(EvalItem(i, utt.speaker, rest, [p for p, _, _ in utt.phones[j:]], prompt, utt.id,
-                                  gt_audio=utt.audio, gt_start_frame=tp))
-    voices = {u.speaker: str(u.extra.get("voice", u.speaker)) for u in utts}
+                                  gt_audio=utt.audio, gt_start_frame=sum(prompt.durations),
+                                  durations=list(dur) if reference_durations else None, utterance_id=utt.id))
+    voices = {u.speaker: str(u.extra.get("voice", u.speaker)) for u in list(utts) + list(pool)}
     for it in items:
         it.voice = voices.get(it.speaker, it.speaker)
     return items, skipped
@@ -228,7 +309,8 @@ def _plot_similarity(path: Path, rows: list[dict]) -> None:
 
 @dataclass
 class _Mode:
-    """What one mode's cells share: the items, the left-out utterances, the mel panels and (once) the floor."""
+    """What the cells of one mode and prompt source share: the items, the left-out utterances, the mel panels and
+    (once) the floor."""
 
     name: str
     items: list[EvalItem]
@@ -237,6 +319,23 @@ class _Mode:
     show: set[int]
     floor: dict | None = None
     panels: list = field(default_factory=list)
+    source: str | None = None  # the prompt source of continuation ("same" or "other"); None in text-only
+
+
+def _group(durations: str, source: str | None) -> str:
+    """The name of a durations / prompt-source group in file names: "" for the default (predicted, same)."""
+    parts = ([] if durations == "predicted" else [f"durations-{durations}"]) + \
+        ([] if source in (None, "same") else [f"prompt-{source}"])
+    return "_".join(parts)
+
+
+def _comma_list(value: str, allowed: Sequence[str], option: str) -> list[str]:
+    """A comma list of ``allowed`` values (deduplicated, in order); a clear error naming ``option`` otherwise."""
+    got = list(dict.fromkeys(v.strip() for v in str(value).split(",") if v.strip()))
+    bad = [v for v in got if v not in allowed]
+    if bad or not got:
+        raise ValueError(f"{option} must be a comma list of {', '.join(allowed)}; got {value!r}")
+    return got
 
 
 def _mean(values) -> float | None:
@@ -281,6 +380,16 @@ class TTSTask(EvaluationTask):
         parser.add_argument("--vocoder", default="griffinlim", help="griffinlim[:N_ITER] or a TorchScript vocoder path")
         parser.add_argument("--duration-scale", type=float, default=1.0, help="multiply predicted durations")
         parser.add_argument("--asr-threads", type=int, default=1)
+        parser.add_argument("--durations", default="predicted",
+                            help="predicted (the duration model's), reference (the utterance's own aligned durations: "
+                                 "the duration model's share of the WER), or both comma-separated (default predicted)")
+        parser.add_argument("--prompt-source", default="same",
+                            help="continuation: same (the utterance's own first seconds; the rest is spoken), other "
+                                 "(the first seconds of the next utterance of the same speaker; the whole utterance "
+                                 "is spoken: Voicebox's zero-shot setting), or both comma-separated (default same)")
+        parser.add_argument("--first-words", type=int, default=3,
+                            help="continuation: wer_first counts the errors on the first N reference words after the "
+                                 "prompt, wer_rest on the others (default 3)")
 
     # ----------------------------------------------------------------------------------------------- evaluate
     def setup(self) -> None:
@@ -288,6 +397,19 @@ class TTSTask(EvaluationTask):
         bad = [m for m in self.modes if m not in MODES]
         if bad or not self.modes:
             raise ValueError(f"--mode must be among {MODES}, got {self.args.mode!r}")
+        args = self.args
+        self.durations = _comma_list(getattr(args, "durations", "predicted"), DURATIONS, "--durations")
+        self.sources = _comma_list(getattr(args, "prompt_source", "same"), PROMPT_SOURCES, "--prompt-source")
+        self.first_words = int(getattr(args, "first_words", 3))
+        if self.first_words < 1:
+            raise ValueError(f"--first-words must be >= 1, got {self.first_words}")
+        if args.texts and "reference" in self.durations:
+            raise ValueError("--durations reference synthesises with the utterances' own aligned durations, and "
+                             "--texts sentences have no alignment: use --durations predicted with --texts")
+        if args.texts and "other" in self.sources and "continuation" in self.modes:
+            raise ValueError("--prompt-source other speaks a split utterance after another utterance's prompt; with "
+                             "--texts every sentence already follows a prompt of another sentence: use "
+                             "--prompt-source same with --texts")
         self.judge = None
 
     def load(self, ckpt):
@@ -312,6 +434,7 @@ class TTSTask(EvaluationTask):
         utts = [u for u in everything if u.split == args.split or u.speaker in heldout]
         if not utts:
             raise ValueError(f"{manifest}: no utterances in split {args.split!r} (nor of the checkpoint's test speakers)")
+        pool = utts  # --prompt-source other: prompts from the whole split, not only the first --num-utterances
         if args.num_utterances:
             utts = utts[: args.num_utterances]
         texts = None
@@ -331,31 +454,54 @@ class TTSTask(EvaluationTask):
                   "vocoder": vocoder_identity(args.vocoder, self.vocoder), "duration_scale": args.duration_scale}
         hidden = {"utterances": [u.id for u in utts],
                   "alignments": data_digest([[u.id, u.phones, u.words] for u in utts])}
-        self.state = {}
+        self.state: dict[str, list[_Mode]] = {}
         for mode in self.modes:
-            items, skipped = build_items(module, utts, mode, args.prompt_seconds, texts)
-            if not items:
-                raise ValueError(f"no utterance can be evaluated in mode {mode!r}: " + "; ".join(skipped[:3]))
-            for s in skipped:
-                self.say(f"gf evaluate --task tts: left out {s}")
-            others = {}  # another speaker's prompt for every continuation item (the similarity baseline)
-            if mode == "continuation":
-                for it in items:
-                    cand = [o for o in items if o.voice != it.voice]
-                    others[it.index] = cand[it.index % len(cand)] if cand else None
-            show = {it.index for it in items[: min(2, len(items))]}  # the utterances in the mel figure
-            self.state[mode] = state = _Mode(mode, items, skipped, others, show)
-            mode_fields = {"mode": mode, **fields, "prompt_seconds": args.prompt_seconds if mode == "continuation"
-                           else None}
-            info = {"manifest": str(manifest), "vocoder_file": vocoder_file, "skipped": len(skipped)}
-            for spec in (s for sweep in self.sweeps() for s in sweep):
-                yield Cell([spec], mode_fields, hidden, info, table=mode, data=state,
-                           label=f"{mode} {spec.describe()}: synthesis, vocoder, ASR")
+            for source in (self.sources if mode == "continuation" else [None]):
+                state = self._state(module, utts, pool, mode, source, texts)
+                self.state.setdefault(mode, []).append(state)
+                keyed = hidden if source != "other" else {  # the prompts come from the rest of the split too
+                    **hidden, "prompt_alignments": data_digest([[u.id, u.phones, u.words] for u in pool])}
+                for durations in self.durations:
+                    mode_fields = {"mode": mode, **fields,
+                                   "prompt_seconds": args.prompt_seconds if mode == "continuation" else None}
+                    info = {"manifest": str(manifest), "vocoder_file": vocoder_file, "skipped": len(state.skipped)}
+                    # the error split's settings: keyed away from their defaults, written always, so that rows made
+                    # before they existed (predicted durations, the utterance's own prompt) still match
+                    split = {"durations": durations}
+                    if mode == "continuation":  # what the continuation rows and their analysis columns depend on
+                        split.update(prompt_source=source, first_words=self.first_words)
+                    for name, value in split.items():
+                        (info if value == _SPLIT_DEFAULTS[name] else mode_fields)[name] = value
+                    what = mode if mode == "text-only" else f"{mode} (prompt: {source})"
+                    for spec in (s for sweep in self.sweeps() for s in sweep):
+                        yield Cell([spec], mode_fields, keyed, info, table=mode, data=(state, durations),
+                                   label=f"{what}, {durations} durations, {spec.describe()}: synthesis, vocoder, ASR")
+
+    def _state(self, module, utts, pool, mode: str, source: str | None, texts) -> _Mode:
+        """The items of one mode and prompt source, the other voice of each (similarity) and the utterances shown."""
+        items, skipped = build_items(module, utts, mode, self.args.prompt_seconds, texts,
+                                     reference_durations="reference" in self.durations and texts is None,
+                                     prompt_source=source or "same", pool=pool)
+        what = mode if source is None else f"{mode} with --prompt-source {source}"
+        if not items:
+            raise ValueError(f"no utterance can be evaluated in mode {what}: " + "; ".join(skipped[:3]))
+        for reason in skipped:
+            self.say(f"gf evaluate --task tts: {what}: left out {reason}")
+        others = {}  # another speaker's prompt for every continuation item (the similarity baseline)
+        if mode == "continuation":
+            for it in items:
+                cand = [o for o in items if o.voice != it.voice]
+                others[it.index] = cand[it.index % len(cand)] if cand else None
+        show = {it.index for it in items[: min(2, len(items))]}  # the utterances in the mel figure
+        return _Mode(mode, items, skipped, others, show, source=source)
 
     def _floor(self, state: _Mode) -> dict:
-        """The ground truth through the same vocoder and ASR (and the raw audio), its speaker similarities and the
+        """The ground truth through the same vocoder and ASR (and the raw audio), its speaker similarities, for
+        continuation the errors on the first words and the rest and the level jump at the prompt's end (of the
+        utterance's own prompt only: with another utterance's prompt the ground truth has no such boundary), and the
         mel panels; on rank 0 (``{}`` elsewhere)."""
         from datamodules.audio import load_audio
+        from tasks.tts.analysis import boundary_jump, split_error_rate
         from tasks.tts.asr import word_error_rate
 
         module, items, mode = self.module, state.items, state.name
@@ -369,18 +515,25 @@ class TTSTask(EvaluationTask):
             wav = load_audio(it.gt_audio, sr)
             mel = fe.mel(wav)
             voc = self.vocoder(mel)
+            jump = boundary_jump(mel, it.gt_start_frame) if mode == "continuation" and state.source == "same" \
+                else None
             local.append({"hyp_v": self.judge.transcribe(voc[it.gt_start_frame * hop:].numpy(), sr),
                           "hyp_r": self.judge.transcribe(wav[it.gt_start_frame * hop:].numpy(), sr),
-                          "mel": mel if it.index in state.show else None,
+                          "mel": mel if it.index in state.show else None, "jump": jump,
                           **self._similarities(state, it, module.normalize(mel[it.gt_start_frame:]))})
         gt = self.gather(local, len(items))
         if gt is None:
             return {}
-        state.panels += [(f"ground truth {it.index} ({it.speaker}): {it.reference[:60]}", r["mel"].numpy())
+        source = "" if state.source in (None, "same") else f", the whole utterance ({state.source} prompt)"
+        state.panels += [(f"ground truth {it.index} ({it.speaker}{source}): {it.reference[:60]}", r["mel"].numpy())
                          for it, r in zip(items, gt) if r["mel"] is not None]
-        return {"floor": word_error_rate(refs, [r["hyp_v"] for r in gt]),
-                "floor_raw": word_error_rate(refs, [r["hyp_r"] for r in gt]),
-                "sim_gt_prompt": _mean(r["sim_p"] for r in gt), "sim_gt_other": _mean(r["sim_o"] for r in gt)}
+        floor = {"floor": word_error_rate(refs, [r["hyp_v"] for r in gt]),
+                 "floor_raw": word_error_rate(refs, [r["hyp_r"] for r in gt]),
+                 "sim_gt_prompt": _mean(r["sim_p"] for r in gt), "sim_gt_other": _mean(r["sim_o"] for r in gt)}
+        if mode == "continuation":
+            first, rest, _ = split_error_rate(refs, [r["hyp_v"] for r in gt], self.first_words)
+            floor.update(floor_first=first, floor_rest=rest, floor_boundary_jump=_mean(r["jump"] for r in gt))
+        return floor
 
     @staticmethod
     def _similarities(state: _Mode, it: EvalItem, mel: torch.Tensor) -> dict:
@@ -395,10 +548,12 @@ class TTSTask(EvaluationTask):
         """One setting of one mode. Under ``torchrun`` the ground-truth utterances and the synthesis batches
         (synthesis, vocoder, ASR, similarity) are split across the ranks, round-robin, and gathered on rank 0, which
         computes WER and the means and writes every file; each batch's noise is seeded by its position, so the
-        results equal one process's (the timings aside)."""
+        results equal one process's (the timings aside). ``durations="reference"`` synthesises with the items' own
+        aligned durations (:func:`build_items`), so the model speaks at the ground truth's timing."""
+        from tasks.tts.analysis import boundary_jump, split_error_rate
         from tasks.tts.asr import WhisperJudge, word_error_rate
 
-        args, module, state, (spec,) = self.args, self.module, cell.data, cell.specs
+        args, module, (state, durations), (spec,) = self.args, self.module, cell.data, cell.specs
         if self.judge is None:
             self.judge = WhisperJudge(cpu_threads=args.asr_threads)
         if state.floor is None:
@@ -408,15 +563,22 @@ class TTSTask(EvaluationTask):
         sr, hop = fe.sample_rate, fe.hop_length
         out = self.out_path(mode)
         tag = spec.tag(guidance_only=len(self.specs()) == 1)
+        group = _group(durations, state.source)
+        folder = f"{group}_{tag}" if group else tag
         starts = list(range(0, len(items), bs))
         local = []
         for b in self.progress(self.split(len(starts)), desc=cell.label, unit="batch"):
             batch = items[starts[b]:starts[b] + bs]
             g = generator(eval_seed(args.seed, "tts", starts[b]))
             t0 = time.perf_counter()
+            given = None
+            if durations == "reference":
+                given = [it.durations for it in batch]
+                if any(d is None for d in given):
+                    raise ValueError("--durations reference: an utterance has no reference durations (--texts?)")
             res = module.synthesize([check_phones(module, it.text_phones, f"utterance {it.index}") for it in batch],
                                     [it.prompt for it in batch], spec=spec, generator=g,
-                                    duration_scale=args.duration_scale)
+                                    duration_scale=args.duration_scale, durations=given)
             if self.model_device.type == "cuda":
                 torch.cuda.synchronize()
             part = {"nfe": res.nfe, "synth_s": time.perf_counter() - t0, "voc_s": 0.0, "audio_s": 0.0, "utts": []}
@@ -426,8 +588,10 @@ class TTSTask(EvaluationTask):
                 wav = self.vocoder(module.denormalize(mel))
                 part["voc_s"] += time.perf_counter() - t1
                 part["audio_s"] += (mel.shape[0] - tp) * hop / sr
+                log_mel = module.denormalize(mel)
                 part["utts"].append({"wav": wav, "tp": tp, "hyp": self.judge.transcribe(wav[tp * hop:].numpy(), sr),
-                                     "mel": module.denormalize(mel) if it.index in state.show else None,
+                                     "mel": log_mel if it.index in state.show else None,
+                                     "jump": boundary_jump(log_mel, tp) if mode == "continuation" else None,
                                      **self._similarities(state, it, mel[tp:])})
             local.append(part)
         parts = self.gather(local, len(starts))
@@ -436,31 +600,49 @@ class TTSTask(EvaluationTask):
         nfe = parts[-1]["nfe"]
         synth_s, voc_s, audio_s = (sum(p[k] for p in parts) for k in ("synth_s", "voc_s", "audio_s"))
         done = [u for p in parts for u in p["utts"]]
-        for it, u in zip(items, done):
-            _save_wav(out.parent / f"{out.name}_audio" / tag / f"{it.index:04d}.wav", u["wav"], sr,
-                      {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
-                       "prompt": it.prompt_audio_id, "scored_from_seconds": u["tp"] * hop / sr, "w": spec.label,
-                       "nfe": nfe, "sampler": spec.fields(),
-                       "note": "the wav holds the prompt and the continuation; ASR scored the audio "
-                               "after scored_from_seconds against 'text'"})
-            if u["mel"] is not None:
-                state.panels.append((f"{tag} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
         refs, floor = [it.reference for it in items], state.floor
-        return [{"mode": mode, "w": spec.label, "wer": word_error_rate(refs, [u["hyp"] for u in done]),
-                 "floor": floor.get("floor"), "floor_raw": floor.get("floor_raw"), "n": len(items),
-                 "words": sum(len(r.split()) for r in refs), "nfe": nfe, "rtf": synth_s / max(audio_s, 1e-9),
-                 "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
-                 "sim_prompt": _mean(u["sim_p"] for u in done), "sim_other": _mean(u["sim_o"] for u in done),
-                 "sim_gt_prompt": floor.get("sim_gt_prompt"), "sim_gt_other": floor.get("sim_gt_other")}]
+        hyps = [u["hyp"] for u in done]
+        row = {"mode": mode, "w": spec.label, "wer": word_error_rate(refs, hyps),
+               "floor": floor.get("floor"), "floor_raw": floor.get("floor_raw"), "n": len(items),
+               "words": sum(len(r.split()) for r in refs), "nfe": nfe, "rtf": synth_s / max(audio_s, 1e-9),
+               "rtf_vocoder": (synth_s + voc_s) / max(audio_s, 1e-9),
+               "sim_prompt": _mean(u["sim_p"] for u in done), "sim_other": _mean(u["sim_o"] for u in done),
+               "sim_gt_prompt": floor.get("sim_gt_prompt"), "sim_gt_other": floor.get("sim_gt_other")}
+        per = [{} for _ in items]
+        if mode == "continuation":  # where the error is: the first words after the prompt, the rest, the boundary
+            first, rest, per = split_error_rate(refs, hyps, self.first_words)
+            row.update(wer_first=first, wer_rest=rest, floor_first=floor.get("floor_first"),
+                       floor_rest=floor.get("floor_rest"), boundary_jump=_mean(u["jump"] for u in done),
+                       floor_boundary_jump=floor.get("floor_boundary_jump"))
+        whole = state.source == "other"
+        for it, u, errs in zip(items, done, per):
+            extra = {**errs, "boundary_jump": u["jump"]} if mode == "continuation" else {}
+            _save_wav(out.parent / f"{out.name}_audio" / folder / f"{it.index:04d}.wav", u["wav"], sr,
+                      {"text": it.reference, "transcript": u["hyp"], "speaker": it.speaker, "mode": mode,
+                       "utterance": it.utterance_id, "prompt": it.prompt_audio_id, "prompt_source": state.source,
+                       "durations": durations, "scored_from_seconds": u["tp"] * hop / sr, "w": spec.label,
+                       "nfe": nfe, "sampler": spec.fields(), **extra,
+                       "note": ("the wav holds the prompt (of another utterance of the speaker: 'prompt') and the "
+                                "whole utterance; ASR scored the audio after scored_from_seconds against 'text'"
+                                if whole else "the wav holds the prompt and the continuation; ASR scored the audio "
+                                "after scored_from_seconds against 'text'")})
+            if u["mel"] is not None:
+                state.panels.append((f"{folder} {it.index}: {u['hyp'][:70]}", u["mel"].numpy()))
+        return [row]
 
     def finish(self, table, name) -> None:
-        state, out = self.state[name], table.out
+        states, out = self.state[name], table.out
         if all(r["reused"] for r in table.rows):  # --resume reused every row: the figures are the run's that made them
             return
-        _plot_mels(out.parent / f"{out.name}_mels.png", state.panels)
-        rows = [r for r in table.rows if r.get("sim_prompt") is not None]
-        if name == "continuation" and rows:
-            _plot_similarity(out.parent / f"{out.name}_similarity.png", rows)
+        _plot_mels(out.parent / f"{out.name}_mels.png", [p for state in states for p in state.panels])
+        if name != "continuation":
+            return
+        groups: dict[str, list[dict]] = {}  # one similarity figure per durations / prompt source
+        for r in table.rows:
+            if r.get("sim_prompt") is not None:
+                groups.setdefault(_group(r.get("durations", "predicted"), r.get("prompt_source")), []).append(r)
+        for group, rows in groups.items():
+            _plot_similarity(out.parent / f"{out.name}_similarity{'_' + group if group else ''}.png", rows)
 
     # ----------------------------------------------------------------------------------------------- gf sample
     @classmethod
