@@ -21,6 +21,15 @@
 #                                       # continuation: CONT_SOLVERS, default euler,ancestral) -> results/tts/ablation/
 #   bash tools/tts_results.sh ablate_table  # each run's learning curve and the lever table (tools/tts_ablation_table.py)
 #                                       # -> results/tts/ablation/{curve_<lever>,table}.*
+#   LEVERS="text_encoder phone_position prior prior_source split_dropout conditioning regressor" \
+#     bash tools/tts_results.sh ablate  # issue 37's conditioning levers (text_encoder
+#                                       # phone_position prior prior_source split_dropout conditioning) and the regressor
+#                                       # (configs/tts/espeak_regressor_cpu.yaml); then ablate_wer / ablate_table as above
+#   bash tools/tts_results.sh parts_w   # w_text x w_prompt (parts:text=W:prompt=W) of the split-dropout runs, validation
+#   bash tools/tts_results.sh split     # the error split: RUN with predicted and reference durations, the regressor
+#                                       # run (ablate_regressor), validation then test -> results/tts/split/
+#   bash tools/tts_results.sh continuation  # WER first 3 words vs the rest, the prompt-end jump, own vs another
+#                                       # utterance's prompt (test) -> results/tts/split/test_prompt_source
 #   bash tools/tts_results.sh bench     # RTF of the old and the new synthesis path, side by side -> bench/results/
 #   bash tools/tts_results.sh before    # the first recipe (configs/tts/espeak_cpu_2500.yaml), whose committed
 #                                       # numbers are results/tts/{continuation,text-only}.*: retrain and re-score it
@@ -45,6 +54,7 @@ VAL="--split val --no-progress $NARG"
 pick() { $GF select --val "results/tts/val/$1" --ckpt "$RUN" --metric wer --minimize --print "$2"; }
 unique() { echo "$1" | tr , '\n' | awk '!seen[$0]++' | paste -sd, -; }  # 1,2,2 -> 1,2
 ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr wide deep"  # the levers results/README.md reports
+COND_LEVERS="text_encoder phone_position prior prior_source split_dropout conditioning"  # issue 37's, then regressor
 case "${1:-wer}" in
   data)
     $PY tools/make_tts_corpus.py --out data/tts/espeak --seed 0
@@ -122,6 +132,7 @@ case "${1:-wer}" in
     # one lever each against the reference (the recipe itself), all at STEPS (default 2,500) steps
     mkdir -p runs/tts
     lever_args() {
+      CFG=configs/tts/espeak_cpu.yaml
       case "$1" in
         reference) ARGS=() ;;                                                     # configs/tts/espeak_cpu.yaml
         min_frames) ARGS=(--data.init_args.min_frames 128) ;;                     # crops of 128-704 frames, not all 704
@@ -133,8 +144,19 @@ case "${1:-wer}" in
         # recipe's net at 0.198 steps/s, wide 0.201, deep 0.193; the 1,500-step runs side by side: wide 0.36, deep 0.33
         wide) ARGS=(--model.init_args.net.init_args.d_model 240 --model.init_args.net.init_args.num_layers 4) ;;
         deep) ARGS=(--model.init_args.net.init_args.d_model 160 --model.init_args.net.init_args.num_layers 8) ;;
+        # the conditioning levers (issue 37; docs/tts.md "Conditioning levers"), one at a time, then combined
+        text_encoder) ARGS=(--model.init_args.net.init_args.text_encoder_layers 4) ;;  # ConvNeXt over the phones
+        phone_position) ARGS=(--model.init_args.net.init_args.phone_position true) ;;  # where a frame sits in its phone
+        prior) ARGS=(--model.init_args.net.init_args.prior true) ;;                    # a mel mean with its own loss
+        prior_source) ARGS=(--model.init_args.net.init_args.prior true --model.init_args.prior_source true) ;;  # N(mu, I)
+        split_dropout) ARGS=(--model.init_args.p_drop_text 0.1 --model.init_args.p_drop_prompt 0.1) ;;  # w_text, w_prompt
+        conditioning) ARGS=(--model.init_args.net.init_args.text_encoder_layers 4
+                            --model.init_args.net.init_args.phone_position true --model.init_args.net.init_args.prior true
+                            --model.init_args.p_drop_text 0.1 --model.init_args.p_drop_prompt 0.1) ;;
+        # the same net, conditioning and steps trained as a regressor (the error split's "conditioning alone")
+        regressor) ARGS=(); CFG=configs/tts/espeak_regressor_cpu.yaml ;;
         *) echo "tts_results.sh ablate: unknown lever '$1' (reference, min_frames, no_join, mask_70, uniform_time," \
-             "constant_lr, wide, deep)" >&2; return 2 ;;
+             "constant_lr, wide, deep, $COND_LEVERS, regressor)" >&2; return 2 ;;
       esac
     }
     for lever in ${LEVERS:-$ALL_LEVERS}; do lever_args "$lever"; done  # every name known before any run starts
@@ -143,10 +165,10 @@ case "${1:-wer}" in
       # one after the other on both threads, or with SIDE=1 side by side on one thread each, so that both see the
       # same machine (here: 0.33-0.39 steps/s each side by side, 0.59 alone on a slow day, 1.0-1.1 on a good one)
       if [ -n "${SIDE:-}" ]; then
-        GF_NUM_THREADS=1 $GF fit -c configs/tts/espeak_cpu.yaml --trainer.max_steps "${STEPS:-2500}" \
+        GF_NUM_THREADS=1 $GF fit -c "$CFG" --trainer.max_steps "${STEPS:-2500}" \
           --trainer.default_root_dir "runs/tts/ablate_$lever" "${ARGS[@]}" > "runs/tts/ablate_$lever.log" 2>&1 &
       else
-        $GF fit -c configs/tts/espeak_cpu.yaml --trainer.max_steps "${STEPS:-2500}" \
+        $GF fit -c "$CFG" --trainer.max_steps "${STEPS:-2500}" \
           --trainer.default_root_dir "runs/tts/ablate_$lever" "${ARGS[@]}" > "runs/tts/ablate_$lever.log" 2>&1
       fi
     done
@@ -157,13 +179,18 @@ case "${1:-wer}" in
     for lever in ${LEVERS:-$ALL_LEVERS}; do
       for mode in ${MODES:-text-only continuation}; do
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
-        $EVAL --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode $mode $P \
-          --guidance 2 --solver euler --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/ablation/val_${lever}_$mode"
+        if [ "$lever" = regressor ]; then  # its one prediction (solver regress), unguided
+          VS=(--guidance 1 --solver regress); TS=(--guidance 1 --solver regress)
+        else
+          S=$([ "$mode" = continuation ] && echo "${CONT_SOLVERS:-euler,ancestral}" || echo euler,ancestral)
+          T=$([[ "$S" == *ancestral* ]] && echo "--temperature 0.5" || echo "")  # only a stochastic solver reads it
+          VS=(--guidance 2 --solver euler --nfe 16 --time-grid sway:-1)
+          TS=(--guidance 2 --solver "$S" $T --nfe 16 --time-grid sway:-1)
+        fi
+        $EVAL --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode $mode $P "${VS[@]}" \
+          --no-progress --out "results/tts/ablation/val_${lever}_$mode"
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 3" || echo "")
-        S=$([ "$mode" = continuation ] && echo "${CONT_SOLVERS:-euler,ancestral}" || echo euler,ancestral)
-        T=$([[ "$S" == *ancestral* ]] && echo "--temperature 0.5" || echo "")  # only a stochastic solver reads it
-        $EVAL --ckpt "runs/tts/ablate_$lever" $NARG --mode $mode $P --guidance 2 \
-          --solver "$S" $T --nfe 16 --time-grid sway:-1 --no-progress \
+        $EVAL --ckpt "runs/tts/ablate_$lever" $NARG --mode $mode $P "${TS[@]}" --no-progress \
           --out "results/tts/ablation/test_${lever}_$mode"
       done
     done
@@ -175,6 +202,46 @@ case "${1:-wer}" in
       fi
     done
     $PY tools/tts_ablation_table.py --levers ${LEVERS:-$ALL_LEVERS} --out results/tts/ablation/table
+    ;;
+  parts_w)
+    # separate guidance for text and prompt (runs trained with p_drop_text / p_drop_prompt: LEVERS, default
+    # split_dropout conditioning): w_text x w_prompt on validation continuation (40 utterances, Euler NFE 16)
+    mkdir -p results/tts/ablation
+    GRID=""
+    for wt in 1 2 3; do for wp in 1 1.5 2 3; do GRID="$GRID,parts:text=$wt:prompt=$wp"; done; done
+    for lever in ${LEVERS:-split_dropout conditioning}; do
+      $EVAL --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode continuation --prompt-seconds 1 \
+        --guidance "${GRID#,}" --solver euler --nfe 16 --time-grid sway:-1 --no-progress \
+        --out "results/tts/ablation/val_${lever}_parts"
+    done
+    ;;
+  split)
+    # where the error comes from (issue 37): the recipe's run with the duration model's and the reference durations,
+    # and the same net trained as a regressor (LEVERS=regressor ablate first), both modes; validation (40
+    # utterances) then test, at the recipe's sampler (ancestral T = 0.5, w = 2, NFE 16, sway) and Euler
+    mkdir -p results/tts/split
+    for mode in ${MODES:-text-only continuation}; do
+      for split in val test; do
+        if [ "$split" = val ]; then SP=(--split val --num-utterances 40); PS=1; else SP=($NARG); PS=3; fi
+        P=$([ "$mode" = continuation ] && echo "--prompt-seconds $PS" || echo "")
+        $EVAL --ckpt "$RUN" "${SP[@]}" --mode $mode $P --durations predicted,reference --guidance 2 \
+          --solver euler,ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
+          --out "results/tts/split/${split}_flow_$mode"
+        if [ -d runs/tts/ablate_regressor ]; then
+          $EVAL --ckpt runs/tts/ablate_regressor "${SP[@]}" --mode $mode $P --durations predicted,reference \
+            --guidance 1,2 --solver regress --no-progress --out "results/tts/split/${split}_regressor_$mode"
+        fi
+      done
+    done
+    ;;
+  continuation)
+    # why continuation trails text-only (issue 37): WER on the first 3 words after the prompt against the rest, the
+    # level jump at the prompt's end, and a prompt from another utterance of the same speaker (Voicebox's zero-shot
+    # setting) beside the utterance's own; test, the recipe's sampler
+    mkdir -p results/tts/split
+    $EVAL --ckpt "$RUN" $NARG --mode continuation --prompt-seconds 3 --prompt-source same,other --first-words 3 \
+      --guidance 2 --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
+      --out results/tts/split/test_prompt_source
     ;;
   bench)
     $PY bench/tts_rtf.py --ckpt "$RUN"
@@ -196,6 +263,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|continuation|bench|before|short|sample" >&2; exit 2
     ;;
 esac
