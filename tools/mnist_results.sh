@@ -17,6 +17,10 @@
 #   bash tools/mnist_results.sh fidnoise   # FID's spread over 3 seeds of the generated set (one cell; FID_N=1000: sweep size)
 #   bash tools/mnist_results.sh samplers   # FID (1,000 samples) of FM-OT's ODE (midpoint) vs stochastic samplers (ancestral,
 #                                          # sde at temperature 1), NFE 10 and 20, w = 1 and its best w = 2 (CKPT= picks the checkpoint)
+#   bash tools/mnist_results.sh beyond_train  # issue 36: the model, two guides (its step-500 checkpoint; a smaller net) and
+#                                          # the MeanFlow model
+#   bash tools/mnist_results.sh beyond     # FID (1,000) vs NFE 1-20: CFG, autoguidance, MeanFlow, midpoint/ancestral
+#                                          # -> results/image/mnist_beyond*, tools/quality_nfe.py's table and figure
 #   VARIANT=res1_nodrop bash tools/mnist_results.sh mainjob  # train a lighter main job (bench/main_job.py's VARIANTS), time
 #                                          # it, and score it: domain FD + agreement, w in {1,2}, NFE 20, sample seeds 0-2
 # RUNS (default runs) is where the runs live; every table is written after each cell and --resume keeps
@@ -167,5 +171,39 @@ for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'
         --out results/image/mnist_mainjob --resume
     done
     ;;
-  *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise|samplers|mainjob" >&2; exit 2 ;;
+  beyond_train)
+    # issue 36 (autoguidance and one-step flows): the model (mnist_fmot, the shipped net, 2,000 steps; its step-500
+    # checkpoint is one guide), a smaller guide (half the channels, 1,000 steps: Karras et al.'s smaller and
+    # shorter-trained guide) and the MeanFlow model (configs/mnist_meanflow.yaml, 2,000 steps)
+    ls "$RUNS"/mnist_fmot/checkpoints/*-step=2000.ckpt >/dev/null 2>&1 || $GF fit -c configs/mnist_fmot.yaml
+    ls "$RUNS"/mnist_fmot_guide_small/checkpoints/*-step=1000.ckpt >/dev/null 2>&1 || \
+      $GF fit -c configs/mnist_fmot.yaml --trainer.default_root_dir "$RUNS/mnist_fmot_guide_small" \
+        --trainer.max_steps 1000 --model.init_args.net.init_args.model_channels 8 \
+        --model.init_args.net.init_args.num_head_channels 16
+    ls "$RUNS"/mnist_meanflow/checkpoints/*-step=2000.ckpt >/dev/null 2>&1 || $GF fit -c configs/mnist_meanflow.yaml
+    ;;
+  beyond)
+    # the quality-vs-NFE table of issue 36: sweep-sized FID (1,000 samples vs the 4,500 digits; BEYOND_N) of
+    #   CFG (midpoint at NFE 2-20, ancestral T = 1 at NFE 1-20) over w,
+    #   autoguidance with each guide (the run's step-500 checkpoint; the small net) over w,
+    #   MeanFlow at 1, 2, 4 jumps (and Euler 10, 20 on its instantaneous velocity) over w;
+    # each method's best w per NFE is picked from these rows (tools/quality_nfe.py), the figure and table with it
+    n=${BEYOND_N:-1000}
+    M=$(at_step fmot 2000)
+    A=(--num-samples "$n" --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF"
+       --precision "${FID_PRECISION:-bf16}" --out results/image/mnist_beyond --resume)
+    $GF evaluate --task image --ckpt "$M" --solver midpoint --nfe 2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
+    $GF evaluate --task image --ckpt "$M" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
+    for g in "$(at_step fmot 500)" "$(at_step fmot_guide_small 1000)"; do
+      $GF evaluate --task image --ckpt "$M" --guide-ckpt "$g" --solver midpoint --nfe 2,4,10,20 --guidance 1.5,2,3 "${A[@]}"
+      $GF evaluate --task image --ckpt "$M" --guide-ckpt "$g" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 \
+        --guidance 1.5,2,3 "${A[@]}"
+    done
+    MF=$(at_step meanflow 2000)
+    $GF evaluate --task image --ckpt "$MF" --solver meanflow --steps 1,2,4 --guidance 1,1.5,2 "${A[@]}"
+    $GF evaluate --task image --ckpt "$MF" --solver euler --steps 10,20 --guidance 1,1.5,2 "${A[@]}"
+    $PY tools/quality_nfe.py --rows results/image/mnist_beyond.json --metric fid --minimize \
+      --out results/image/mnist_beyond_best
+    ;;
+  *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise|samplers|mainjob|beyond_train|beyond" >&2; exit 2 ;;
 esac
