@@ -877,6 +877,14 @@ class _AtEnd(nn.Module):
             return self._net(t, x, cond, r=r)
         return self._net(t, x, cond, null_mask=null_mask, r=r)
 
+    @property
+    def condition_parts(self) -> tuple[str, ...] | None:
+        """The net's condition parts (:mod:`gf.guidance.parts`), so part guidance reaches a two-time net too."""
+        return getattr(self._net, "condition_parts", None)
+
+    def drop_condition(self, cond: Any, parts: Any) -> Any:
+        return self._net.drop_condition(cond, parts)
+
 
 @dataclass(frozen=True)
 class _DenoiserOptions:

@@ -5,6 +5,7 @@ spec's guide field, and --guide-ckpt through gf evaluate (rows keyed on the guid
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -153,6 +154,7 @@ def test_guide_ckpt_through_gf_evaluate(tmp_path):
     gf(*args, "--guide-ckpt", tmp_path / "guide", cwd=tmp_path)
     rows = json.loads((tmp_path / "auto.json").read_text())
     assert len(rows) == 2 and len({r["guide"] for r in rows}) == 1 and len(rows[0]["guide"]) == 64
+    assert all(Path(r["guide_checkpoint"]).parent.parent == tmp_path / "guide" for r in rows)  # where it came from
     gf(*args, "--guide-ckpt", tmp_path / "guide", "--resume", cwd=tmp_path)  # the same guide: reused
     assert len(json.loads((tmp_path / "auto.json").read_text())) == 2
     gf(*args, "--guide-ckpt", tmp_path / "guide2", "--resume", cwd=tmp_path)  # another guide: new rows

@@ -30,7 +30,7 @@ ROWS = [
 
 def test_best_w_per_method_and_nfe():
     best = quality_nfe.best_per_nfe(ROWS, ROWS, "fid", minimize=True)
-    got = {(b["key"][1], b["key"][3], b["nfe"]): (b["w"], b["row"]["fid"]) for b in best}
+    got = {(dict(b["key"][1])["solver"], dict(b["key"][1])["guide"], b["nfe"]): (b["w"], b["row"]["fid"]) for b in best}
     assert got == {("midpoint", None, 10): (2.0, 20.0), ("midpoint", None, 20): (1.0, 25.0),
                    ("midpoint", "abcdef1234", 10): (3.0, 18.0), ("meanflow", None, 1): (1.5, 35.0)}
 
@@ -56,3 +56,28 @@ def test_planning_rows_use_nfe_per_plan_and_the_cli_writes_table_and_figure(tmp_
     assert table[0]["method"] == "DDPM-v, ddpm, CFG" and table[0]["nfe"] == 100.0
     assert table[0]["normalized_return_se"] == 0.01 and (tmp_path / "best.png").is_file()
     assert "| DDPM-v, ddpm, CFG | 100 | 1.5 | 0.7 ± 0.01 |" in capsys.readouterr().out
+
+
+def test_ties_go_to_the_lower_weight_by_value_and_duplicates_are_refused():
+    rows = [_row("c", "euler", 4, 10.0, 5.0), _row("c", "euler", 4, 2.0, 5.0)]
+    (b,) = quality_nfe.best_per_nfe(rows, rows, "fid", minimize=True)
+    assert b["w"] == 2.0  # as numbers: 2 < 10 (as strings "10.0" < "2.0")
+    twice = [_row("c", "euler", 4, 2.0, 5.0, seed=0), _row("c", "euler", 4, 2.0, 6.0, seed=1)]
+    with pytest.raises(ValueError, match="two rows of c at NFE 4, w 2.0.*seeds 0 and 1"):
+        quality_nfe.best_per_nfe(twice, twice, "fid", minimize=True)
+
+
+def test_other_task_settings_are_other_methods():
+    rows = [_row("c", "euler", 4, 2.0, 20.0, num_samples=1000), _row("c", "euler", 4, 2.0, 25.0, num_samples=2000),
+            _row("c", "euler", 4, 1.0, 21.0, num_samples=1000)]
+    best = quality_nfe.best_per_nfe(rows, rows, "fid", minimize=True)
+    assert sorted((b["row"]["num_samples"], b["w"], b["row"]["fid"]) for b in best) == [(1000, 2.0, 20.0),
+                                                                                        (2000, 2.0, 25.0)]
+
+
+def test_labels_name_guides_by_their_checkpoint_the_longest_pattern_winning():
+    row = _row("runs/mnist_fmot/checkpoints/e-step=2000.ckpt", "midpoint", 10, 2.0, 1.0, guide="ab" * 32,
+               guide_checkpoint="runs/mnist_fmot/checkpoints/e-step=500.ckpt")
+    key = quality_nfe.method_key(row)
+    names = [("mnist_fmot/", "FM-OT"), ("step=500", "step-500")]
+    assert quality_nfe.label_of(key, names, row) == "FM-OT, midpoint, auto (step-500)"

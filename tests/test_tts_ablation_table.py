@@ -60,3 +60,18 @@ def test_missing_table_and_duplicate_solver_are_refused(tmp_path):
     path.write_text(json.dumps([_row("text-only", "euler", 0.7, 0.2), _row("text-only", "euler", 0.6, 0.2)]))
     with pytest.raises(ValueError, match="two rows of solver 'euler'"):
         tool.main(["--levers", "reference", "--folder", str(tmp_path)])
+
+
+def test_a_regressor_fills_the_euler_columns_and_says_so(tmp_path):
+    tool = _tool()
+    for split, mode, wer in (("val", "text-only", 0.9), ("val", "continuation", 0.95), ("test", "text-only", 0.8),
+                             ("test", "continuation", 0.85)):
+        (tmp_path / f"{split}_regressor_{mode}.json").write_text(json.dumps([_row(mode, "regress", wer, 0.2)]))
+    row = tool.lever_row(tmp_path, "regressor", 1000)
+    assert row["lever"] == "regressor (solver regress in the Euler columns)"
+    assert row["val_text-only_euler"] == 0.9 and row["test_continuation_euler"] == 0.85
+    assert "test_text-only_ancestral" not in row
+    (tmp_path / "val_regressor_text-only.json").write_text(json.dumps([_row("text-only", "regress", 0.9, 0.2),
+                                                                      _row("text-only", "euler", 0.7, 0.2)]))
+    with pytest.raises(ValueError, match="regressor's table holds rows of other solvers"):
+        tool.lever_row(tmp_path, "regressor", 1000)

@@ -602,6 +602,13 @@ def test_meanflow_with_every_option(jvp):
     m.eval()
     out = m.synthesize([[4, 5], [6]], steps=1, generator=torch.Generator().manual_seed(0))
     assert out.nfe == 1 and all(torch.isfinite(mel).all() for mel in out.mels)
+    # part guidance reaches the two-time net through the jump sampler's wrapper; equal weights are CFG
+    parts = m.synthesize([[4, 5], [6]], steps=1, guidance="parts:text=2:prompt=2",
+                         generator=torch.Generator().manual_seed(0))
+    cfg = m.synthesize([[4, 5], [6]], steps=1, guidance=2.0, generator=torch.Generator().manual_seed(0))
+    assert parts.nfe == 1
+    for a, b in zip(parts.mels, cfg.mels):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------- guidance per part
@@ -623,3 +630,19 @@ def test_part_guidance_on_the_net_is_the_nested_formula_and_equal_weights_are_cf
         cfg = guided_velocity(net, t, x, cond, 2.0)
         same = guided_velocity(net, t, x, cond, parse_guidance("parts:text=2:prompt=2"))
         torch.testing.assert_close(same, cfg, rtol=1e-4, atol=1e-5)
+
+
+def test_options_that_would_be_ignored_are_refused():
+    with pytest.raises(ValueError, match="text_encoder_kernel 5 .* text_encoder_layers is 0"):
+        _net({"text_encoder_kernel": 5})
+    with pytest.raises(ValueError, match="prior_weight 2.0 .* net has no prior"):
+        _module({}, prior_weight=2.0)
+
+
+def test_clip_x1_is_refused_under_prior_source():
+    from gf.sampling import SampleSpec
+
+    m = _module(OPTIONS["prior"], prior_source=True)
+    with pytest.raises(ValueError, match="clip_x1 1.0 clips .* residual"):
+        m.resolve_spec(SampleSpec(solver="ancestral", steps=4, clip_x1=1.0))
+    m.resolve_spec(SampleSpec(solver="euler", steps=4, clip_x1=1.0))  # euler does not read clip_x1

@@ -376,6 +376,7 @@ def test_texts_refuse_reference_durations_and_other_prompts(tmp_path, capsys, ar
     (["--durations", "oracle"], "--durations"),
     (["--prompt-source", "elsewhere"], "--prompt-source"),
     (["--first-words", "0"], "--first-words"),
+    (["--durations", "predicted,reference", "--duration-scale", "1.2"], "--duration-scale 1.2"),
 ])
 def test_bad_values_name_their_option(tmp_path, capsys, argv, needle):
     from gf.cli import main

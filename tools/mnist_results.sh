@@ -175,12 +175,14 @@ for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'
     # issue 36 (autoguidance and one-step flows): the model (mnist_fmot, the shipped net, 2,000 steps; its step-500
     # checkpoint is one guide), a smaller guide (half the channels, 1,000 steps: Karras et al.'s smaller and
     # shorter-trained guide) and the MeanFlow model (configs/mnist_meanflow.yaml, 2,000 steps)
-    ls "$RUNS"/mnist_fmot/checkpoints/*-step=2000.ckpt >/dev/null 2>&1 || $GF fit -c configs/mnist_fmot.yaml
+    ls "$RUNS"/mnist_fmot/checkpoints/*-step=2000.ckpt >/dev/null 2>&1 || \
+      $GF fit -c configs/mnist_fmot.yaml --trainer.default_root_dir "$RUNS/mnist_fmot"
     ls "$RUNS"/mnist_fmot_guide_small/checkpoints/*-step=1000.ckpt >/dev/null 2>&1 || \
       $GF fit -c configs/mnist_fmot.yaml --trainer.default_root_dir "$RUNS/mnist_fmot_guide_small" \
         --trainer.max_steps 1000 --model.init_args.net.init_args.model_channels 8 \
         --model.init_args.net.init_args.num_head_channels 16
-    ls "$RUNS"/mnist_meanflow/checkpoints/*-step=2000.ckpt >/dev/null 2>&1 || $GF fit -c configs/mnist_meanflow.yaml
+    ls "$RUNS"/mnist_meanflow/checkpoints/*-step=2000.ckpt >/dev/null 2>&1 || \
+      $GF fit -c configs/mnist_meanflow.yaml --trainer.default_root_dir "$RUNS/mnist_meanflow"
     ;;
   beyond)
     # the quality-vs-NFE table of issue 36: sweep-sized FID (1,000 samples vs the 4,500 digits; BEYOND_N) of
@@ -190,16 +192,18 @@ for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'
     # each method's best w per NFE is picked from these rows (tools/quality_nfe.py), the figure and table with it
     n=${BEYOND_N:-1000}
     M=$(at_step fmot 2000)
+    G1=$(at_step fmot 500)  # the guides, assigned before use (a failed $(...) in a for list would not stop the script)
+    G2=$(at_step fmot_guide_small 1000)
+    MF=$(at_step meanflow 2000)
     A=(--num-samples "$n" --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF"
        --precision "${FID_PRECISION:-bf16}" --out results/image/mnist_beyond --resume)
     $GF evaluate --task image --ckpt "$M" --solver midpoint --nfe 2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
     $GF evaluate --task image --ckpt "$M" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
-    for g in "$(at_step fmot 500)" "$(at_step fmot_guide_small 1000)"; do
+    for g in "$G1" "$G2"; do
       $GF evaluate --task image --ckpt "$M" --guide-ckpt "$g" --solver midpoint --nfe 2,4,10,20 --guidance 1.5,2,3 "${A[@]}"
       $GF evaluate --task image --ckpt "$M" --guide-ckpt "$g" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 \
         --guidance 1.5,2,3 "${A[@]}"
     done
-    MF=$(at_step meanflow 2000)
     $GF evaluate --task image --ckpt "$MF" --solver meanflow --steps 1,2,4 --guidance 1,1.5,2 "${A[@]}"
     $GF evaluate --task image --ckpt "$MF" --solver euler --steps 10,20 --guidance 1,1.5,2 "${A[@]}"
     $PY tools/quality_nfe.py --rows results/image/mnist_beyond.json --metric fid --minimize \

@@ -8,13 +8,12 @@ episodes or utterances when ``--val`` holds the validation ones). Writes ``{out}
 method and NFE), ``{out}.png`` (the metric against NFE, one line per method) and prints a Markdown table.
 
     python tools/quality_nfe.py --rows results/image/mnist_beyond.json --metric fid --minimize \\
-        --name step=500=guide:step-500 --name guide_small=guide:small --out results/image/mnist_beyond_best
+        --name mnist_fmot/=FM-OT --name step=500=step-500 --name guide_small=small net --out results/image/mnist_beyond_best
     python tools/quality_nfe.py --val results/rl/planner/val/a.json --rows results/rl/planner/test/a.json \\
         --metric normalized_return_mean --maximize --out results/rl/beyond_best
 
-``--name PATTERN=LABEL`` names a checkpoint or a guide whose path or weights hash contains ``PATTERN`` (guides are
-recorded by their weights hash; ``--guide-of HASH_PREFIX=LABEL`` is the same for a guide alone). NFE is the rows'
-``nfe`` (``nfe_per_plan`` for planning rows).
+``--name PATTERN=LABEL`` names a checkpoint or a guide whose path contains ``PATTERN`` (a guide by the rows'
+``guide_checkpoint``, else its weights hash). NFE is the rows' ``nfe`` (``nfe_per_plan`` for planning rows).
 """
 
 from __future__ import annotations
@@ -55,23 +54,51 @@ def nfe_of(row: dict) -> float:
     raise ValueError(f"a row has neither 'nfe' nor 'nfe_per_plan': {sorted(row)[:12]}...")
 
 
+#: task fields that make two rows different methods (beside the checkpoint and the spec's setting)
+TASK_FIELDS = ("num_samples", "mode", "durations", "prompt_source", "replan_every", "rtg", "episodes", "env", "split")
+
+
 def method_key(row: dict) -> tuple:
-    """What makes two rows the same method: checkpoint, solver, temperature and guide (``None`` for CFG)."""
-    return (row.get("checkpoint"), row.get("solver"), row.get("temperature"), row.get("guide"))
+    """What makes two rows the same method: the checkpoint, every setting field but the guidance and the steps
+    (:func:`gf.evaluation.selection.setting_of`: solver, its options, precision, guide...) and the task fields
+    :data:`TASK_FIELDS`. The seed is not in it (validation and test rows differ in it)."""
+    from gf.evaluation.selection import setting_of
+
+    setting = tuple((k, v) for k, v in setting_of(row) if k not in ("guidance", "steps"))
+    return (row.get("checkpoint"), setting, tuple((k, _plain(row.get(k))) for k in TASK_FIELDS))
 
 
-def label_of(key: tuple, names: list[tuple[str, str]]) -> str:
-    ckpt, solver, temp, guide = key
+def _plain(v: Any) -> Any:
+    return json.dumps(v, sort_keys=True) if isinstance(v, (list, dict)) else v
 
-    def name(value: Any) -> str | None:
-        for pattern, label in names:
-            if value is not None and pattern in str(value):
-                return label
-        return None
+
+def _field(key: tuple, name: str) -> Any:
+    return dict(key[1]).get(name)
+
+
+def _w_order(w: Any) -> tuple:
+    """Ties go to the lower weight: numbers by value, then schedules and part weights by their spec."""
+    try:
+        return (0, float(w), "")
+    except (TypeError, ValueError):
+        return (1, 0.0, str(w))
+
+
+def label_of(key: tuple, names: list[tuple[str, str]], row: dict | None = None) -> str:
+    """``run, solver [T], CFG | auto (guide)``; ``names`` (pattern, label) name checkpoints and guides: the first
+    pattern in the path, and for a guide the first one that is not also in the model's path."""
+    ckpt, guide = key[0], _field(key, "guide")
+    solver, temp = _field(key, "solver"), _field(key, "temperature")
+
+    def name(value: Any, unlike: Any = None) -> str | None:
+        hits = [label for p, label in names if value is not None and p in str(value)]
+        own = [label for p, label in names if value is not None and p in str(value) and p not in str(unlike or "")]
+        return (own or hits or [None])[0]
 
     run = name(ckpt) or (Path(str(ckpt)).parent.parent.name if ckpt else "?")
-    how = solver + (f" T{temp:g}" if isinstance(temp, (int, float)) else "")
-    guidance = "CFG" if guide is None else f"auto ({name(guide) or str(guide)[:8]})"
+    how = str(solver) + (f" T{temp:g}" if isinstance(temp, (int, float)) else "")
+    where = (row or {}).get("guide_checkpoint")
+    guidance = "CFG" if guide is None else f"auto ({name(where, ckpt) or name(guide) or str(guide)[:8]})"
     return f"{run}, {how}, {guidance}"
 
 
@@ -79,25 +106,38 @@ def _better(a: float, b: float, minimize: bool) -> bool:
     return a < b if minimize else a > b
 
 
+def _index(rows: list[dict], what: str) -> dict[tuple, dict]:
+    """``(method, NFE, guidance) -> row``; two rows of one cell (e.g. two seeds in one table) are an error."""
+    out: dict[tuple, dict] = {}
+    for r in rows:
+        k = (method_key(r), nfe_of(r), str(r.get("guidance")))
+        if k in out:
+            raise ValueError(f"the {what} rows hold two rows of {r.get('checkpoint')} at NFE {k[1]:g}, w "
+                             f"{r.get('guidance')} with the same setting (seeds {out[k].get('seed')} and "
+                             f"{r.get('seed')}?): give tables with one row per setting")
+        out[k] = r
+    return out
+
+
 def best_per_nfe(select: list[dict], report: list[dict], metric: str, minimize: bool) -> list[dict]:
     """Per method and NFE: the ``select`` row with the best ``metric`` (ties: the lower ``w``), and the ``report`` row
     of the same method, NFE and guidance (a ``ValueError`` naming the setting when ``report`` lacks it)."""
     chosen: dict[tuple, dict] = {}
-    for r in select:
+    for r in _index(select, "selection").values():
         v = r.get(metric)
         if v is None or (isinstance(v, float) and math.isnan(v)):
             continue
         k = (method_key(r), nfe_of(r))
         old = chosen.get(k)
         if old is None or _better(float(v), float(old[metric]), minimize) or (
-                float(v) == float(old[metric]) and str(r.get("guidance")) < str(old.get("guidance"))):
+                float(v) == float(old[metric]) and _w_order(r.get("guidance")) < _w_order(old.get("guidance"))):
             chosen[k] = r
-    index = {(method_key(r), nfe_of(r), str(r.get("guidance"))): r for r in report}
+    index = _index(report, "report") if report is not select else _index(select, "selection")
     out = []
-    for (key, nfe), r in sorted(chosen.items(), key=lambda kv: (str(kv[0][0]), kv[0][1])):
+    for (key, nfe), r in sorted(chosen.items(), key=lambda kv: (str(kv[0][0]), str(kv[0][0][1]), kv[0][1])):
         hit = index.get((key, nfe, str(r.get("guidance"))))
         if hit is None:
-            raise ValueError(f"the report rows have no row of {key} at NFE {nfe:g}, w {r.get('guidance')} (the "
+            raise ValueError(f"the report rows have no row of {key[0]} at NFE {nfe:g}, w {r.get('guidance')} (the "
                              "setting chosen on the selection rows): evaluate it there first")
         out.append({"key": key, "nfe": nfe, "w": r.get("guidance"), "selected_on": r.get(metric), "row": hit})
     return out
@@ -129,9 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     table = []
     for b in best:
         r = b["row"]
-        table.append({"method": label_of(b["key"], names), "nfe": b["nfe"], "w": b["w"], args.metric: r.get(args.metric),
+        table.append({"method": label_of(b["key"], names, r), "nfe": b["nfe"], "w": b["w"], args.metric: r.get(args.metric),
                       se: r.get(se), "selected_on": "val" if args.val else "same rows",
                       "selection_value": b["selected_on"], "checkpoint": r.get("checkpoint"), "guide": r.get("guide"),
+                      "guide_checkpoint": r.get("guide_checkpoint"),
                       "ms_per_plan": r.get("ms_per_plan"), "rtf": r.get("rtf"), "forwards": r.get("net_forwards",
                       r.get("forwards_per_plan"))})
     out = Path(args.out)

@@ -53,6 +53,11 @@ def lever_row(folder: Path, lever: str, callback_step: int) -> dict:
         for mode in MODES:
             path = folder / f"{split}_{lever}_{mode}.json"
             rows = by_solver(load_rows(path), path)
+            if "regress" in rows:  # a regressor's one prediction has no ODE: it fills the deterministic (Euler) column
+                if len(rows) > 1:
+                    raise ValueError(f"{path}: a regressor's table holds rows of other solvers ({sorted(rows)})")
+                rows = {"euler": rows.pop("regress")}
+                row["lever"] = f"{lever} (solver regress in the Euler columns)"
             for solver, r in rows.items():
                 key = f"{split}_{mode}_{solver}"
                 row[key] = r["wer"]

@@ -286,6 +286,10 @@ class ResultTable:
     def add(self, row: Mapping[str, Any], key: str | None = None, write: bool = True) -> dict:
         """Append ``row`` (with its ``cell_key``) and, on rank 0, write the table. Returns the stored row."""
         stored = plain(dict(row))
+        if stored.get("guide") and "guide_checkpoint" not in stored:  # which file the guide's weights hash came from
+            from gf.evaluation.guides import guide_checkpoint
+
+            stored["guide_checkpoint"] = guide_checkpoint(stored["guide"])
         if key is not None:
             stored["cell_key"] = key
         stored.setdefault("reused", False)

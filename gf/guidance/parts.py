@@ -104,15 +104,6 @@ def concat_conditions(conds: Sequence[Any]) -> Any:
     return first
 
 
-def _parts_owner(net: Any) -> Any:
-    """The net that declares the condition parts: ``net`` itself, or the net a wrapper holds as ``.net`` (the
-    module's two-time wrapper that fixes ``r``)."""
-    if getattr(net, "condition_parts", None):
-        return net
-    inner = getattr(net, "net", None)
-    return inner if getattr(inner, "condition_parts", None) else net
-
-
 def _check_net(net: Any, parts: tuple[str, ...]) -> None:
     have = getattr(net, "condition_parts", None)
     if not have or not callable(getattr(net, "drop_condition", None)):
@@ -129,8 +120,7 @@ def part_guided_velocity(net: Callable[..., Tensor], t: Tensor, x: Tensor, cond:
     from gf.guidance.field import _count_forwards
 
     parts = guidance.parts
-    owner = _parts_owner(net)
-    _check_net(owner, parts)
+    _check_net(net, parts)
     if cond is None:
         _count_forwards(1)
         return net(t, x, None)
@@ -139,7 +129,7 @@ def part_guided_velocity(net: Callable[..., Tensor], t: Tensor, x: Tensor, cond:
         _count_forwards(1)
         return net(t, x, cond)
     k = len(parts)
-    levels = [owner.drop_condition(cond, parts[i:]) for i in range(k)] + [owner.drop_condition(cond, ())]
+    levels = [net.drop_condition(cond, parts[i:]) for i in range(k)] + [net.drop_condition(cond, ())]
     b = x.shape[0]
     t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
     tt = t.repeat(k + 1) if t.ndim == 1 and t.numel() == b else t.reshape(()) if t.numel() == 1 else t

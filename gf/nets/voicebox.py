@@ -306,6 +306,9 @@ class VoiceboxNet(VelocityNet):
                              f"{text_encoder_layers!r}")
         if text_encoder_kernel < 1:
             raise ValueError(f"VoiceboxNet: text_encoder_kernel must be >= 1, got {text_encoder_kernel}")
+        if text_encoder_kernel != 7 and not text_encoder_layers:
+            raise ValueError(f"VoiceboxNet: text_encoder_kernel {text_encoder_kernel} is the kernel of the text "
+                             "encoder's blocks, but text_encoder_layers is 0 (no encoder): set text_encoder_layers")
         phone_dim = d_model // 2 if phone_dim is None else phone_dim
         self.n_mels, self.num_phones, self.d_model = n_mels, num_phones, d_model
         self.phone_position, self.prior = bool(phone_position), bool(prior)

@@ -403,6 +403,10 @@ class TTSTask(EvaluationTask):
         self.first_words = int(getattr(args, "first_words", 3))
         if self.first_words < 1:
             raise ValueError(f"--first-words must be >= 1, got {self.first_words}")
+        if "reference" in self.durations and float(args.duration_scale) != 1.0:
+            raise ValueError(f"--duration-scale {args.duration_scale} scales the duration model's predictions, and "
+                             "--durations reference uses none: evaluate reference durations at --duration-scale 1 "
+                             "(a separate call from the scaled predicted ones)")
         if args.texts and "reference" in self.durations:
             raise ValueError("--durations reference synthesises with the utterances' own aligned durations, and "
                              "--texts sentences have no alignment: use --durations predicted with --texts")

@@ -200,6 +200,9 @@ class TTSFlowModule(GuidedFlowModule):
         if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0.0 <= weight < float("inf"):
             raise ValueError(f"prior_weight must be a finite number >= 0 (the weight of the prior's mel loss), got "
                              f"{weight!r}")
+        if weight != 1.0 and not getattr(net, "prior", False):
+            raise ValueError(f"prior_weight {weight} weighs the prior's mel loss, but the net has no prior: set "
+                             "model.init_args.net.init_args.prior: true (or leave prior_weight at 1.0)")
         if source and not getattr(net, "prior", False):
             raise ValueError("prior_source: true flows from the prior's mean mu, but the net has no prior: set "
                              "model.init_args.net.init_args.prior: true (or prior_source: false)")
@@ -412,6 +415,17 @@ class TTSFlowModule(GuidedFlowModule):
         return [d[b, :len(f)].tolist() for b, f in enumerate(full)]
 
     @torch.no_grad()
+    def resolve_spec(self, spec=None, **changes):
+        """:meth:`GuidedFlowModule.resolve_spec`, refusing ``clip_x1`` under ``prior_source``: there the flow's
+        ``x1`` prediction is the residual ``x1 - mu``, so clipping it would not bound the mel."""
+        from gf.sampling import reads
+
+        spec = super().resolve_spec(spec, **changes)
+        if self.prior_source and "clip_x1" in reads(spec.solver) and spec.clip_x1 is not None:
+            raise ValueError(f"clip_x1 {spec.clip_x1} clips the flow's x1 prediction, which with prior_source: true is "
+                             "the residual x1 - mu, not the mel: sample this model without --clip-x1")
+        return spec
+
     def synthesize(self, phone_ids: list[list[int]], prompts: Sequence[Prompt | None] | None = None,
                    guidance=None, steps: int | None = None, solver: str | None = None,
                    generator: torch.Generator | None = None, durations: list[list[int]] | None = None,
