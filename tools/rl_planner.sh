@@ -19,6 +19,8 @@
 #   x1_cs    data prediction on FM-CS
 #   v_ot     v-prediction on FM-OT, MSE to v = alpha x0 - sigma x1, the velocity derived on the path
 #   ddpm_v   Decision Diffuser's baseline with v-prediction (200-knot cosine DDPM)
+#   meanflow the one-step planner (issue 36): MeanFlow's average velocity on FM-OT, 1-2 jumps per plan
+#            (configs/d4rl/hopper_medium_meanflow_cpu.yaml; its JVP makes a step ~2x a flow step)
 #   (v on FM-CS is not a separate method: there v = -(2 / pi) u, the velocity up to a constant scale)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,7 +47,8 @@ train_args() {  # config and overrides of a method
     x1_cs) echo "configs/d4rl/hopper_medium_diffusion_v_cpu.yaml --model.init_args.prediction x1 --model.init_args.scheduler $CS" ;;
     v_ot) echo "configs/d4rl/hopper_medium_diffusion_v_cpu.yaml --model.init_args.scheduler $OT" ;;
     ddpm_v) echo "configs/d4rl/hopper_medium_diffusion_v_cpu.yaml" ;;
-    *) echo "unknown method '$1' (flow flow_cs x1_ot x1_cs v_ot ddpm_v)" >&2; return 2 ;;
+    meanflow) echo "configs/d4rl/hopper_medium_meanflow_cpu.yaml" ;;
+    *) echo "unknown method '$1' (flow flow_cs x1_ot x1_cs v_ot ddpm_v meanflow)" >&2; return 2 ;;
   esac
 }
 case "${1:-}" in
@@ -71,6 +74,9 @@ case "${1:-}" in
           ddpm_v)  # Decision Diffuser's sampler; its K = 100 test takes the (w, T) chosen here at K = 10
             GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver ddpm --steps 10 --guidance 1.0,1.5,2.0 \
               --temperature 0.25,0.5 ;;
+          meanflow)  # the one-step planner (issue 36): 1 and 2 jumps per plan
+            GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver meanflow --steps 1,2 \
+              --guidance 1.0,1.5,2.0,2.5,3.0 ;;
           *)
             det=euler; [ "$m" = flow ] || [ "$m" = flow_cs ] || det=ddim
             # the stochastic path sampler at K = 5 and 10 (its T = 0.25: lower T was better at every w on every

@@ -30,6 +30,8 @@
 #                                       # run (ablate_regressor), validation then test -> results/tts/split/
 #   bash tools/tts_results.sh continuation  # WER first 3 words vs the rest, the prompt-end jump, own vs another
 #                                       # utterance's prompt (test) -> results/tts/split/test_prompt_source
+#   bash tools/tts_results.sh beyond    # issue 36: autoguidance vs CFG at NFE 16, MeanFlow at 1/2/4 jumps (WER, RTF)
+#                                       # -> results/tts/beyond/
 #   bash tools/tts_results.sh bench     # RTF of the old and the new synthesis path, side by side -> bench/results/
 #   bash tools/tts_results.sh before    # the first recipe (configs/tts/espeak_cpu_2500.yaml), whose committed
 #                                       # numbers are results/tts/{continuation,text-only}.*: retrain and re-score it
@@ -243,6 +245,31 @@ case "${1:-wer}" in
       --guidance 2 --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
       --out results/tts/split/test_prompt_source
     ;;
+  beyond)
+    # issue 36 on speech: autoguidance (the guide: RUN's step-GUIDE_STEP checkpoint, default 1000) against CFG at
+    # NFE 16, and the one-step model (configs/tts/espeak_meanflow_cpu.yaml, trained here first if missing) at 1, 2, 4
+    # jumps; w chosen on validation (40 utterances), then the test rows at the chosen w (tools/quality_nfe.py)
+    mkdir -p results/tts/beyond
+    MF=${MF_RUN:-runs/tts/espeak_meanflow_cpu}
+    [ -d "$MF/checkpoints" ] || $GF fit -c configs/tts/espeak_meanflow_cpu.yaml --trainer.default_root_dir "$MF"
+    G=$(ls "$RUN"/checkpoints/*-step=${GUIDE_STEP:-1000}.ckpt | head -n 1)
+    for mode in ${MODES:-text-only continuation}; do
+      for split in val test; do
+        if [ "$split" = val ]; then SP=(--split val --num-utterances 40); PS=1; else SP=($NARG); PS=3; fi
+        P=$([ "$mode" = continuation ] && echo "--prompt-seconds $PS" || echo "")
+        WS=$([ "$split" = val ] && echo 1,1.5,2,3 || echo "${TEST_W:-1,1.5,2,3}")
+        $EVAL --ckpt "$RUN" "${SP[@]}" --mode $mode $P --guidance "$WS" --solver ancestral --temperature 0.5 \
+          --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/beyond/${split}_$mode"
+        $EVAL --ckpt "$RUN" --guide-ckpt "$G" "${SP[@]}" --mode $mode $P --guidance "$WS" --solver ancestral \
+          --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/beyond/${split}_$mode"
+        $EVAL --ckpt "$MF" "${SP[@]}" --mode $mode $P --guidance "$WS" --solver meanflow --steps 1,2,4 \
+          --no-progress --out "results/tts/beyond/${split}_$mode"
+      done
+      $PY tools/quality_nfe.py --val "results/tts/beyond/val_$mode.json" --rows "results/tts/beyond/test_$mode.json" \
+        --metric wer --minimize --name "$RUN=flow" --name "$MF=MeanFlow" --name "step=${GUIDE_STEP:-1000}=step-${GUIDE_STEP:-1000}" \
+        --out "results/tts/beyond/best_$mode"
+    done
+    ;;
   bench)
     $PY bench/tts_rtf.py --ckpt "$RUN"
     ;;
@@ -263,6 +290,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|continuation|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|continuation|beyond|bench|before|short|sample" >&2; exit 2
     ;;
 esac
