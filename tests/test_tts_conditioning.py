@@ -36,12 +36,7 @@ OPTION_IDS = list(OPTIONS)
 DURS = [[2, 3, 0, 4, 1], [3, 1, 2], [1, 1, 1, 1, 2, 1]]  # 10, 6 and 7 frames; a zero-length phone inside the first
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _net(opts: dict | None = None, seed: int = 0, **extra) -> VoiceboxNet:

@@ -26,12 +26,7 @@ M = 8
 FE = MelFrontend(n_mels=M)  # 16 kHz, hop 256: 62.5 frames a second
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ----------------------------------------------------------------------------------------------- alignment

@@ -16,12 +16,7 @@ from tasks.tts.module import Prompt, TTSFlowModule, draw_frame_spans
 M = 8
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def meta(n_symbols=6, n_mels=M):
