@@ -100,5 +100,5 @@ def test_the_d4rl_configs_are_the_generators_output(tmp_path, capsys):
     load_tool("make_d4rl_configs").main(["--out", str(tmp_path)])
     shipped = Path(__file__).resolve().parents[1] / "configs" / "d4rl"
     made = sorted(p.name for p in tmp_path.glob("*.yaml"))
-    assert made == sorted(p.name for p in shipped.glob("*.yaml")) and len(made) == 72
+    assert made == sorted(p.name for p in shipped.glob("*.yaml")) and len(made) == 90  # 3 envs x 3 datasets x 5 methods x (GPU, CPU)
     assert [n for n in made if (tmp_path / n).read_text() != (shipped / n).read_text()] == []
