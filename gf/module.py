@@ -59,7 +59,7 @@ from gf.sampling.base import SamplingProblem, get_sampler
 from gf.sampling.ode import Known, ODESolution
 from gf.sampling.path import Denoised
 from gf.sampling.time_grids import check_time_grid, parse_time_grid
-from gf.training.objective import TrainingObjective, free_coordinates
+from gf.training.objective import TrainingObjective, masked_mean
 from gf.training.time_sampling import loss_weight, parse_time_sampler
 
 __all__ = ["GuidedFlowModule", "unpack_batch"]
@@ -457,10 +457,7 @@ class GuidedFlowModule(LightningModule):
             else None
         if weight is not None:  # per sample, broadcast over its coordinates
             err = err * weight
-        if known is None and loss_mask is None:
-            return torch.mean(err)
-        free = free_coordinates(err, known, loss_mask)
-        return (err * free).sum() / free.sum().clamp(min=1.0)
+        return masked_mean(err, known, loss_mask)
 
     def on_train_start(self) -> None:
         """Fix the base of the per-step seeds: the checkpoint's when resuming (``--ckpt_path``), else

@@ -210,7 +210,8 @@ def _old_voicebox_module():
         src = subprocess.run(["git", "show", f"{OLD_COMMIT}:gf/nets/voicebox.py"], cwd=ROOT, capture_output=True,
                              text=True, check=True, timeout=60).stdout
     except (OSError, subprocess.SubprocessError):
-        pytest.skip(f"git or commit {OLD_COMMIT[:7]} not available")
+        pytest.skip(f"cannot run here: needs git and commit {OLD_COMMIT[:7]} in this checkout's history (a shallow "
+                    "clone lacks it); test_off_matches_the_old_forward_written_by_hand checks the same without git")
     mod = types.ModuleType("_voicebox_7da0c49")
     exec(compile(src, "voicebox@7da0c49", "exec"), mod.__dict__)
     return mod
@@ -227,6 +228,25 @@ def _hand_old_forward(net: VoiceboxNet, t, x, cond, null_mask=None):
     h = torch.cat([net.time_emb(t)[:, None], h], dim=1)
     key = torch.cat([torch.ones(x.shape[0], 1, dtype=torch.bool), fm], dim=1)
     return torch.where(fm[..., None], net.out(net.transformer(h, key)[:, 1:]), 0.0)
+
+
+def test_off_matches_the_old_forward_written_by_hand():
+    """Without git: the old parameters only (their names and the input width) and the old forward, by hand."""
+    off = dict(text_encoder_layers=0, text_encoder_kernel=7, phone_position=False, prior=False)
+    net, explicit = _net(), _net(off)
+    assert not net.needs_phone_sequence
+    assert set(net.init_args) == {*TINY, "ff_mult", "phone_dim", "dropout", "two_time"}  # nothing new recorded
+    assert explicit.init_args == net.init_args
+    old_parts = ("phone_emb.", "inp.", "conv_pos.", "time_emb.", "transformer.", "out.")
+    assert all(k.startswith(old_parts) for k in net.state_dict())
+    assert net.inp.in_features == 2 * net.n_mels + net.phone_emb.embedding_dim  # cat[x, context, E(phones)]
+    t, x, cond = _cond(DURS)
+    base = {k: cond[k] for k in ("phones", "context", "frame_mask")}
+    for kw in ({}, {"null_mask": torch.tensor([False, True, False])}):
+        want = _hand_old_forward(net, t, x, base, kw.get("null_mask"))
+        torch.testing.assert_close(net(t, x, base, **kw), want, atol=1e-5, rtol=0)
+        assert torch.equal(explicit(t, x, base, **kw), net(t, x, base, **kw))
+        assert torch.equal(net(t, x, cond, **kw), net(t, x, base, **kw))  # sequence keys ignored without options
 
 
 def test_off_is_the_net_before_the_options():

@@ -49,7 +49,7 @@ import torch
 from torch import Tensor, nn
 
 from gf.guidance.auto import Autoguided, autoguided_velocity
-from gf.guidance.parts import PartGuidance, part_guided_velocity
+from gf.guidance.parts import PartGuidance, concat_conditions, part_guided_velocity
 from gf.guidance.schedules import GuidanceSchedule, weight_at
 
 __all__ = [
@@ -125,15 +125,7 @@ def batch_size_of(cond: Any) -> int | None:
 
 def stack_conditions(cond: Any) -> Any:
     """Concatenate a condition with itself along the batch dimension (tensors, dicts, lists and tuples)."""
-    if isinstance(cond, Tensor):
-        if cond.ndim == 0:
-            raise ValueError("condition tensors need a batch dimension, got a 0-dim tensor")
-        return torch.cat([cond, cond], dim=0)
-    if isinstance(cond, dict):
-        return {k: stack_conditions(v) for k, v in cond.items()}
-    if isinstance(cond, (list, tuple)):
-        return type(cond)(stack_conditions(v) for v in cond)
-    return cond
+    return concat_conditions([cond, cond])
 
 
 def index_condition(cond: Any, idx: Tensor) -> Any:

@@ -91,6 +91,8 @@ def concat_conditions(conds: Sequence[Any]) -> Any:
     """Conditions of equal structure concatenated along the batch dimension (tensors, dicts, lists, tuples)."""
     first = conds[0]
     if isinstance(first, Tensor):
+        if first.ndim == 0:
+            raise ValueError("condition tensors need a batch dimension, got a 0-dim tensor")
         return torch.cat(list(conds), dim=0)
     if isinstance(first, dict):
         keys = set(first)

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["TrainingObjective", "free_coordinates", "masked_mean_per_sample"]
+__all__ = ["TrainingObjective", "free_coordinates", "masked_mean", "masked_mean_per_sample"]
 
 
 class TrainingObjective(ABC):
@@ -44,6 +44,14 @@ def free_coordinates(err: Tensor, known: Any = None, loss_mask: Tensor | None = 
     if loss_mask is not None:
         free = free & loss_mask.to(device=err.device, dtype=torch.bool)
     return free.expand_as(err).to(err.dtype)
+
+
+def masked_mean(err: Tensor, known: Any = None, loss_mask: Tensor | None = None) -> Tensor:
+    """The scalar mean of ``err`` over its :func:`free_coordinates` (all of them when both are ``None``)."""
+    if known is None and loss_mask is None:
+        return torch.mean(err)
+    free = free_coordinates(err, known, loss_mask)
+    return (err * free).sum() / free.sum().clamp(min=1.0)
 
 
 def masked_mean_per_sample(err: Tensor, known: Any = None, loss_mask: Tensor | None = None) -> Tensor:

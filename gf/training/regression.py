@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from gf.training.objective import TrainingObjective, free_coordinates
+from gf.training.objective import TrainingObjective, masked_mean
 
 __all__ = ["RegressionObjective"]
 
@@ -45,8 +45,4 @@ class RegressionObjective(TrainingObjective):
         t = torch.zeros(b, dtype=x1.dtype, device=x1.device)
         null_mask = sample_null_mask(b, module.p_uncond, device=x1.device, generator=generator)
         pred = call_net(module.net, t, x, cond, null_mask if cond is not None else None)
-        err = (pred - x1) ** 2
-        if known is None and loss_mask is None:
-            return err.mean()
-        free = free_coordinates(err, known, loss_mask)
-        return (err * free).sum() / free.sum().clamp(min=1.0)
+        return masked_mean((pred - x1) ** 2, known, loss_mask)
