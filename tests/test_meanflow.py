@@ -153,6 +153,40 @@ def test_loss_equals_one_written_by_hand(omega, p):
     torch.testing.assert_close(got, want, rtol=2e-4, atol=1e-6)
 
 
+def test_loss_runs_under_bf16_autocast_as_bf16_mixed_training_does():
+    """precision bf16-mixed (the image configs' ``auto`` on a CPU with native bf16) runs the loss under autocast: the
+    net's outputs are bf16 while the path's velocity is float32; the guided target (omega != 1) and the JVP mix them."""
+    m = _module(r_neq_t=0.5, omega=2.0, adaptive_p=1.0)
+    x1, y = torch.randn(8, 2), torch.randint(0, 3, (8,))
+    want = m.loss(x1, y, generator=torch.Generator().manual_seed(4))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = m.loss(x1, y, generator=torch.Generator().manual_seed(4))
+    assert got.dtype == torch.float32 and torch.isfinite(got)
+    torch.testing.assert_close(got, want, rtol=0.05, atol=0.02)  # bf16 keeps 8 bits of mantissa
+    got.backward()
+    assert m.net.inp.weight.grad.abs().sum() > 0
+
+
+def test_func_jvp_of_the_adm_unet_runs_in_float32_under_bf16_autocast():
+    """bf16-mixed MeanFlow training on the image net: the JVP of the U-Net under autocast met float32 inputs with
+    bf16 weights in its convolutions; the JVP now runs with autocast off and equals the float32 one."""
+    torch.manual_seed(0)
+    net = ADMUNet(image_size=32, in_channels=1, model_channels=16, num_res_blocks=1, channel_mult=(1, 2, 4),
+                  attention_resolutions=(8,), num_head_channels=32, num_classes=10, two_time=True)
+    x, v, y = torch.randn(2, 1, 32, 32), torch.randn(2, 1, 32, 32), torch.tensor([3, 7])
+    t, r = torch.tensor([0.2, 0.6]), torch.tensor([0.5, 0.9])
+
+    def f(x, tt, rr):
+        return net(tt, x, y, r=rr)
+
+    want = time_derivative(f, x, t, r, v)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = time_derivative(f, x, t, r, v)
+    for g, w in zip(got, want):
+        assert g.dtype == torch.float32
+        torch.testing.assert_close(g, w)
+
+
 def test_zero_interval_is_the_cfm_loss_and_gradients_flow():
     """r_neq_t = 0, omega = 1, p = 0: every sample has r = t, the target is dx_t, and the loss is the CFM loss of
     the net's instantaneous velocity; its gradient reaches the net."""

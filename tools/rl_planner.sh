@@ -4,14 +4,15 @@
 #   METHODS="v_ot ddpm_v" SEEDS="0 1 2 3 4" bash tools/rl_planner.sh train   # runs/d4rl/planner/<method>_s<seed>
 #   bash tools/rl_planner.sh validate   # each checkpoint's own sweep on validation episodes (--seed 1, 10 episodes)
 #   bash tools/rl_planner.sh select     # per checkpoint: the best (sampler, w, T) on its validation rows (gf select)
-#   bash tools/rl_planner.sh test       # the chosen setting of every checkpoint on the test episodes (--seed 0, 20)
+#   bash tools/rl_planner.sh test       # the chosen setting of every checkpoint on the test episodes (--seed 0, 20);
+#                                       # meanflow: its best w at each number of jumps (1 and 2 NFE)
 #   bash tools/rl_planner.sh replan1    # the same checkpoints replanning every env step (the paper's loop), validated
 #                                       # at K = 5, 10 (ddpm_v: 10) with the K = 10 sweep's w around its choice
 #                                       # (rows in val/<m>_r1_s<seed>)
 #   bash tools/rl_planner.sh autoguide  # autoguidance (guide: the run's step-GUIDE_STEP checkpoint), validated and
 #                                       # its best cell tested like the CFG cells (rows in val|test/<m>_auto_s<seed>)
 #   bash tools/rl_planner.sh falls      # the fall analysis (tools/rl_falls.py) of each method's seed-0 choice
-#   bash tools/rl_planner.sh tables     # the output/loss table, the per-seed table and the fall figure
+#   bash tools/rl_planner.sh tables     # the output/loss table, the per-seed table, the one-step table (onestep_s0)
 # The methods (one training objective each; same net, data, horizon, batch and steps):
 #   flow     velocity on FM-OT (the paper's; configs/d4rl/hopper_medium_flow_cpu.yaml)
 #   flow_cs  velocity on FM-CS (the cosine path)
@@ -103,6 +104,15 @@ case "${1:-}" in
     for s in ${SEEDS:-0}; do
       for m in ${METHODS:-flow v_ot ddpm_v}; do
         [ -f "$OUT/val/${m}_s$s.json" ] || continue
+        if [ "$m" = meanflow ]; then  # the one-step planner: its best w at each number of jumps (1 and 2 NFE)
+          $GF select --val "$OUT/val/${m}_s$s" --metric normalized_return_mean --maximize --group-by steps \
+            --print steps,guidance | while read -r steps w; do
+            GF_NUM_THREADS=1 $GF evaluate --task rl --ckpt "$(ckpt "$m" "$s")" --seed 0 --episodes "${EPT:-20}" \
+              --replan-every 4 --rtg 0.8 --noise-std 1.0 --solver meanflow --steps "$steps" --guidance "$w" \
+              --out "$OUT/test/${m}_s$s" --resume "${RE[@]}"
+          done
+          continue
+        fi
         read -r solver steps w temp <<<"$($GF select --val "$OUT/val/${m}_s$s" --metric normalized_return_mean \
           --maximize --print solver,steps,guidance,temperature)"
         T=(); [ "$temp" = None ] || [ "$temp" = "" ] || [ "$temp" = - ] || T=(--temperature "$temp")
@@ -159,6 +169,8 @@ case "${1:-}" in
   tables)
     $PY tools/rl_planner_table.py outloss --root "$OUT" --methods flow flow_cs x1_ot x1_cs v_ot ddpm_v --seed 0
     $PY tools/rl_planner_table.py seeds --root "$OUT" --flow "${FLOW:-v_ot}" --baseline ddpm_v --seeds ${SEEDS:-0 1 2 3 4}
+    [ -f "$OUT/val/meanflow_s0.json" ] && \
+      $PY tools/rl_planner_table.py onestep --root "$OUT" --methods flow v_ot v_ot_auto --baseline ddpm_v --seed 0
     ;;
   *) echo "usage: bash tools/rl_planner.sh train|validate|select|test|replan1|autoguide|falls|tables" >&2; exit 2 ;;
 esac

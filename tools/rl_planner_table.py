@@ -2,6 +2,7 @@
 
     python tools/rl_planner_table.py outloss --methods flow flow_cs x1_ot x1_cs v_ot ddpm_v --seed 0
     python tools/rl_planner_table.py seeds --flow v_ot --baseline ddpm_v --seeds 0 1 2 3 4
+    python tools/rl_planner_table.py onestep --seed 0
 
 ``outloss``: per method (one training seed), the best validation cell of each sampler family (deterministic:
 ``euler`` / ``ddim``; stochastic: ``ancestral`` = ``ddpm``) and the run's chosen setting on the test episodes.
@@ -10,6 +11,10 @@
 on one run) and its test return; the flow at its chosen K (<= 10 NFE) against the baseline at K = 100 (and at its
 chosen K = 10) with each seed's (w, T) from its K = 10 sweep; mean +- s.e. over seeds, the one-sided 95% lower
 bound of the difference of means (Welch), and the worst flow seed against the baseline's median seed.
+
+``onestep``: the one-step planner (``meanflow``) at each number of jumps (its best w per jump count on validation)
+beside the flows' and the autoguided flow's chosen settings and DDPM-v at its chosen K = 10 and at K = 100 (the
+same (w, T)), on one training seed's test episodes, with NFE and milliseconds per plan.
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ STOCH = ("ancestral", "ddpm")
 NAMES = {"flow": "velocity, FM-OT (the paper's)", "flow_cs": "velocity, FM-CS", "x1_ot": "x1 (data), FM-OT",
          "x1_cs": "x1 (data), FM-CS", "v_ot": "v, FM-OT", "ddpm_v": "DDPM-v (200-knot cosine, v)",
          "v_ot_auto": "v, FM-OT, autoguided (guide: its step-2000 or -6000 checkpoint, chosen on validation)",
-         "flow_auto": "velocity, FM-OT, autoguided by its step-2000 checkpoint"}
+         "flow_auto": "velocity, FM-OT, autoguided by its step-2000 checkpoint",
+         "meanflow": "MeanFlow (average velocity, FM-OT), one-step planner"}
 
 
 def _rows(root: str, kind: str, method: str, seed: int) -> list[dict]:
@@ -143,9 +149,44 @@ def seeds(a) -> dict:
     return {"lines": lines, "per_seed": per, "summary": summary}
 
 
+def onestep(a) -> dict:
+    """The one-step planner per jump count against the other planners' chosen cells (one training seed)."""
+    entries = []  # (label, method, chosen validation cell, test overrides)
+    mf = _rows(a.root, "val", "meanflow", a.seed)
+    for k in sorted({int(r["steps"]) for r in mf}):
+        entries.append((f"MeanFlow, {k} jump{'s' if k > 1 else ''}", "meanflow",
+                        choose([r for r in mf if int(r["steps"]) == k]), {}))
+    for m in a.methods:
+        if m in ("meanflow", a.baseline):
+            continue
+        try:
+            entries.append((NAMES.get(m, m), m, choose(_rows(a.root, "val", m, a.seed)), {}))
+        except FileNotFoundError as e:
+            print(f"skip {m}: {e}", file=sys.stderr)
+    bc = choose(_rows(a.root, "val", a.baseline, a.seed))
+    entries.append((f"{NAMES.get(a.baseline, a.baseline)}, chosen K", a.baseline, bc, {}))
+    entries.append((f"{NAMES.get(a.baseline, a.baseline)}, K = 100", a.baseline, bc, {"steps": 100}))
+    lines = ["| planner | setting (chosen on validation) | NFE per plan | validation | test return (length) | ms per plan |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    out = []
+    for label, m, cell, over in entries:
+        try:
+            t = report(cell, {0: _rows(a.root, "test", m, a.seed)}, METRIC, **over).rows[0]
+        except (FileNotFoundError, ValueError) as e:  # MissingCell is a ValueError
+            print(f"{label}: no test row ({e})", file=sys.stderr)
+            continue
+        setting = dict(cell.setting, **over)
+        lines.append(f"| {label} | {_label(setting)} | {t['nfe_per_plan']:g} | {cell.validation_mean:.3f} | "
+                     f"{t[METRIC]:.3f} +- {t['normalized_return_se']:.3f} ({_lengths(t)}) | {t['ms_per_plan']:.0f} |")
+        out.append({"planner": label, "method": m, "setting": setting, "val": cell.validation_mean,
+                    **{k: t[k] for k in (METRIC, "normalized_return_se", "mean_length", "nfe_per_plan",
+                                         "ms_per_plan")}})
+    return {"lines": lines, "rows": out, "seed": a.seed}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", choices=["outloss", "seeds"])
+    p.add_argument("what", choices=["outloss", "seeds", "onestep"])
     p.add_argument("--root", default="results/rl/planner")
     p.add_argument("--methods", nargs="+", default=list(NAMES))
     p.add_argument("--seed", type=int, default=0)
@@ -153,8 +194,9 @@ def main(argv=None) -> None:
     p.add_argument("--baseline", default="ddpm_v")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     a = p.parse_args(argv)
-    res = outloss(a) if a.what == "outloss" else seeds(a)
-    name = os.path.join(a.root, "outloss" if a.what == "outloss" else f"seeds_{a.flow}_vs_{a.baseline}")
+    res = {"outloss": outloss, "seeds": seeds, "onestep": onestep}[a.what](a)
+    name = os.path.join(a.root, {"outloss": "outloss", "seeds": f"seeds_{a.flow}_vs_{a.baseline}",
+                                 "onestep": f"onestep_s{a.seed}"}[a.what])
     with open(name + ".md", "w") as fh:
         fh.write("\n".join(res["lines"]) + "\n")
     with open(name + ".json", "w") as fh:

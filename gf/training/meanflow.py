@@ -63,8 +63,10 @@ def time_derivative(f: Callable[[Tensor, Tensor, Tensor], Tensor], x: Tensor, t:
     t - eps)) / (2 eps)`` without one."""
     if mode == "func":
         # the fused attention kernels have no forward-mode derivative (PyTorch raises for the CPU flash kernel);
-        # the math kernel is made of operations that have one
-        with sdpa_kernel([SDPBackend.MATH]):
+        # the math kernel is made of operations that have one. Autocast is off here: under bf16 autocast the JVP of
+        # the U-Net's convolutions met float32 inputs with bf16 weights (PyTorch 2.x raised), so u and du/dt are
+        # computed in the inputs' precision (float32) even in bf16-mixed training
+        with sdpa_kernel([SDPBackend.MATH]), torch.autocast(x.device.type, enabled=False):
             return torch.func.jvp(f, (x, t, r), (v, torch.ones_like(t), torch.zeros_like(r)))
     if mode != "fd":
         raise ValueError(f"MeanFlowObjective jvp must be one of {', '.join(JVP_MODES)}, got {mode!r}")
@@ -149,7 +151,7 @@ class MeanFlowObjective(TrainingObjective):
         if self.omega != 1.0 and cond is not None:  # v~ = omega v + (1 - omega) u(x_t, t, t | null) where kept
             with torch.no_grad():  # the null condition with the batch's own structure (e.g. its padding mask)
                 u_null = net(t, x_t, cond, null_mask=torch.ones(b, dtype=torch.bool, device=x1.device))
-            guided = torch.lerp(u_null, v, self.omega)
+            guided = torch.lerp(u_null.to(v.dtype), v, self.omega)  # under bf16 autocast the net's output is bf16
             v = torch.where(_bcast(null_mask, v), v, guided)
         if known is not None:  # held coordinates do not move
             v = torch.where(known.mask, torch.zeros((), dtype=v.dtype, device=v.device), v)
