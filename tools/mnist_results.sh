@@ -197,14 +197,18 @@ for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'
     MF=$(at_step meanflow 2000)
     A=(--num-samples "$n" --ref-num 4500 --metrics fid,fd,agreement --classifier "$CLF"
        --precision "${FID_PRECISION:-bf16}" --out results/image/mnist_beyond --resume)
+    # the cells in the order of the goals (a stopped run resumes where it was): MeanFlow's jumps, CFG midpoint,
+    # autoguidance midpoint, then the ancestral sampler's and MeanFlow's Euler cells
+    $GF evaluate --task image --ckpt "$MF" --solver meanflow --steps 1,2,4 --guidance 1,1.5,2 "${A[@]}"
     $GF evaluate --task image --ckpt "$M" --solver midpoint --nfe 2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
-    $GF evaluate --task image --ckpt "$M" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
     for g in "$G1" "$G2"; do
       $GF evaluate --task image --ckpt "$M" --guide-ckpt "$g" --solver midpoint --nfe 2,4,10,20 --guidance 1.5,2,3 "${A[@]}"
+    done
+    $GF evaluate --task image --ckpt "$M" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 --guidance 1,1.5,2,3 "${A[@]}"
+    for g in "$G1" "$G2"; do
       $GF evaluate --task image --ckpt "$M" --guide-ckpt "$g" --solver ancestral --temperature 1 --nfe 1,2,4,10,20 \
         --guidance 1.5,2,3 "${A[@]}"
     done
-    $GF evaluate --task image --ckpt "$MF" --solver meanflow --steps 1,2,4 --guidance 1,1.5,2 "${A[@]}"
     $GF evaluate --task image --ckpt "$MF" --solver euler --steps 10,20 --guidance 1,1.5,2 "${A[@]}"
     $PY tools/quality_nfe.py --rows results/image/mnist_beyond.json --metric fid --minimize \
       --out results/image/mnist_beyond_best
