@@ -88,7 +88,7 @@ def config(env: str, dataset: str, method: str, cpu: bool) -> str:
         sampler = """    sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
       solver: meanflow
       steps: 1
-      guidance: 1.0"""
+      guidance: 2.0  # the planner study's validation choice (hopper-medium, seed 0: 0.292 against 0.132 at w = 1)"""
         roll_sampling = "{}  # the model's sampling (model.init_args.sampling)"
         two_time = "\n        two_time: true  # u(x, t, r) (gf.nets.base)"
     else:

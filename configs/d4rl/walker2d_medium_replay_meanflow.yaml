@@ -67,7 +67,7 @@ model:
     sampling:  # gf sample's default (a gf.sampling.SampleSpec's fields)
       solver: meanflow
       steps: 1
-      guidance: 1.0
+      guidance: 2.0  # the planner study's validation choice (hopper-medium, seed 0: 0.292 against 0.132 at w = 1)
     idm_hidden: 1024
     idm_dropout: 0.1
     idm_lr: 0.0001
