@@ -169,8 +169,11 @@ case "${1:-}" in
   tables)
     $PY tools/rl_planner_table.py outloss --root "$OUT" --methods flow flow_cs x1_ot x1_cs v_ot ddpm_v --seed 0
     $PY tools/rl_planner_table.py seeds --root "$OUT" --flow "${FLOW:-v_ot}" --baseline ddpm_v --seeds ${SEEDS:-0 1 2 3 4}
-    [ -f "$OUT/val/meanflow_s0.json" ] && \
-      $PY tools/rl_planner_table.py onestep --root "$OUT" --methods flow v_ot v_ot_auto --baseline ddpm_v --seed 0
+    for s in ${MF_SEEDS:-0 1}; do  # the one-step planner (issue 36) beside the others, per training seed
+      [ -f "$OUT/val/meanflow_s$s.json" ] || continue
+      $PY tools/rl_planner_table.py onestep --root "$OUT" --methods flow v_ot v_ot_auto --baseline ddpm_v --seed "$s"
+    done
+    $PY tools/rl_planner_table.py seeds --root "$OUT" --flow meanflow --baseline ddpm_v --seeds ${MF_SEEDS:-0 1}
     ;;
   *) echo "usage: bash tools/rl_planner.sh train|validate|select|test|replan1|autoguide|falls|tables" >&2; exit 2 ;;
 esac
