@@ -211,7 +211,7 @@ for k, x in VARIANTS['$v'].items(): print(f'--model.init_args.net.init_args.{k}'
     done
     $GF evaluate --task image --ckpt "$MF" --solver euler --steps 10,20 --guidance 1,1.5,2 "${A[@]}"
     $PY tools/quality_nfe.py --rows results/image/mnist_beyond.json --metric fid --minimize \
-      --name mnist_fmot/=FM-OT --name step=500=its step-500 --name guide_small=half-width net \
+      --name mnist_fmot/=FM-OT --name "step=500=its step-500" --name "guide_small=half-width net" \
       --name mnist_meanflow=MeanFlow --out results/image/mnist_beyond_best
     ;;
   *) echo "usage: $0 curves|ddimeps|probe|crosscheck|sweep|schedules|fid|fidsweep|fidschedules|fidnoise|samplers|mainjob|beyond_train|beyond" >&2; exit 2 ;;
