@@ -152,10 +152,10 @@ def seeds(a) -> dict:
 def onestep(a) -> dict:
     """The one-step planner per jump count against the other planners' chosen cells (one training seed)."""
     entries = []  # (label, method, chosen validation cell, test overrides)
-    mf = _rows(a.root, "val", "meanflow", a.seed)
-    for k in sorted({int(r["steps"]) for r in mf}):
-        entries.append((f"MeanFlow, {k} jump{'s' if k > 1 else ''}", "meanflow",
-                        choose([r for r in mf if int(r["steps"]) == k]), {}))
+    per_jumps = select({0: _rows(a.root, "val", "meanflow", a.seed)}, METRIC, maximize=True, group_by=("steps",))
+    for c in sorted(per_jumps, key=lambda c: int(c.group["steps"])):
+        k = int(c.group["steps"])
+        entries.append((f"MeanFlow, {k} jump{'s' if k > 1 else ''}", "meanflow", c, {}))
     for m in a.methods:
         if m in ("meanflow", a.baseline):
             continue
@@ -175,7 +175,7 @@ def onestep(a) -> dict:
         except (FileNotFoundError, ValueError) as e:  # MissingCell is a ValueError
             print(f"{label}: no test row ({e})", file=sys.stderr)
             continue
-        setting = dict(cell.setting, **over)
+        setting = dict(cell.fields(), **over)  # a jump count's choice holds its steps in its group
         lines.append(f"| {label} | {_label(setting)} | {t['nfe_per_plan']:g} | {cell.validation_mean:.3f} | "
                      f"{t[METRIC]:.3f} +- {t['normalized_return_se']:.3f} ({_lengths(t)}) | {t['ms_per_plan']:.0f} |")
         out.append({"planner": label, "method": m, "setting": setting, "val": cell.validation_mean,
