@@ -276,6 +276,63 @@ def test_meanflow_sampler_holds_known_coordinates_and_refuses_one_time_nets():
         plain.sample(torch.zeros(2, dtype=torch.long), solver="meanflow", steps=1)
 
 
+@pytest.mark.parametrize("scheduler", ["ot", "cosine"])
+@pytest.mark.parametrize("temperature", [0.0, 0.6, 1.0])
+def test_meanflow_ancestral_re_noises_on_the_path_with_the_mixed_noise(scheduler, temperature):
+    """On a point mass c the data prediction x1_hat = x + (1 - t) u(x, t, 1) is c, and the noise the state implies
+    is the starting noise x0; so, written by hand, the state after the first of 2 steps (t = 0.5) is
+    a(0.5) c + s(0.5) (sqrt(1 - T^2) x0 + T z), z the generator's first draw, and the sample is c."""
+    from gf.paths import CondOTScheduler, CosineScheduler
+
+    sched = CondOTScheduler() if scheduler == "ot" else CosineScheduler()
+    a, s = (0.5, 0.5) if scheduler == "ot" else (math.sin(math.pi / 4), math.cos(math.pi / 4))
+    m = GuidedFlowModule(PointMass(2.0), scheduler=sched, data_shape=(3,))
+    x0 = torch.randn(4, 3, generator=torch.Generator().manual_seed(3))
+    spec = m.default_spec().replace(solver="meanflow_ancestral", steps=2, temperature=temperature)
+    sol = m.sample(torch.zeros(4, dtype=torch.long), x0=x0, spec=spec, generator=torch.Generator().manual_seed(7),
+                   return_trajectory=True, return_solution=True)
+    z = torch.randn(4, 3, generator=torch.Generator().manual_seed(7))
+    want = a * 2.0 + s * (math.sqrt(1 - temperature**2) * x0 + temperature * z)
+    torch.testing.assert_close(sol.trajectory[1], want)
+    torch.testing.assert_close(sol.x, torch.full((4, 3), 2.0))
+    assert sol.nfe == 2 and m.last_nfe == 2 and m.last_forwards == 2
+
+
+def test_meanflow_ancestral_at_zero_temperature_is_a_jump_along_u_to_one():
+    """T = 0 on FM-OT: x_{i+1} = x_i + (t_{i+1} - t_i) u(x_i, t_i, 1), written here with a net whose average velocity
+    depends on r (so it differs from the meanflow sampler's u(x_i, t_i, t_{i+1}))."""
+
+    class Affine(PointMass):
+        def forward(self, t, x, cond=None, null_mask=None, r=None):
+            self.calls += 1
+            t = self.batch_time(t, x).reshape(-1, *([1] * (x.ndim - 1)))
+            r = self.batch_time(r, x).reshape(-1, *([1] * (x.ndim - 1)))
+            return self.scale * (0.3 * x + t + r * r)
+
+    m = GuidedFlowModule(Affine(), data_shape=(2,))
+    x0 = torch.randn(3, 2, generator=torch.Generator().manual_seed(0))
+    spec = m.default_spec().replace(solver="meanflow_ancestral", steps=3, temperature=0.0)
+    got = m.sample(torch.zeros(3, dtype=torch.long), x0=x0, spec=spec)
+    x = x0.clone()
+    for t, s in ((0.0, 1 / 3), (1 / 3, 2 / 3), (2 / 3, 1.0)):
+        x = x + (s - t) * (0.3 * x + t + 1.0)
+    torch.testing.assert_close(got, x)
+
+
+def test_meanflow_ancestral_holds_known_coordinates_and_checks_its_inputs():
+    m = GuidedFlowModule(PointMass(2.0), data_shape=(3,))
+    mask, vals = torch.tensor([True, False, False]), torch.full((3,), -7.0)
+    spec = m.default_spec().replace(solver="meanflow_ancestral", steps=3, temperature=1.0)
+    x = m.sample(torch.zeros(4, dtype=torch.long), known=(mask, vals), spec=spec,
+                 generator=torch.Generator().manual_seed(0))
+    assert torch.all(x[:, 0] == -7.0) and torch.allclose(x[:, 1:], torch.full((4, 2), 2.0))
+    with pytest.raises(ValueError, match=r"temperature must be in \[0, 1\]"):
+        m.sample(torch.zeros(2, dtype=torch.long), spec=spec.replace(temperature=1.5))
+    plain = GuidedFlowModule(MLPVelocityNet(3, 2, 16, 1), data_shape=(3,))
+    with pytest.raises(ValueError, match="two-time"):
+        plain.sample(torch.zeros(2, dtype=torch.long), solver="meanflow_ancestral", steps=1)
+
+
 def test_default_sampling_of_a_meanflow_model_is_one_jump_unless_the_config_says():
     m = _module()
     assert (m.sampling.solver, m.sampling.steps) == ("meanflow", 1)

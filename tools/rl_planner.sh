@@ -75,9 +75,12 @@ case "${1:-}" in
           ddpm_v)  # Decision Diffuser's sampler; its K = 100 test takes the (w, T) chosen here at K = 10
             GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver ddpm --steps 10 --guidance 1.0,1.5,2.0 \
               --temperature 0.25,0.5 ;;
-          meanflow)  # the one-step planner (issue 36): 1 and 2 jumps per plan
+          meanflow)  # the one-step planner (issue 36): 1 and 2 jumps per plan, and 2 jumps with noise between
+            # them (meanflow_ancestral: jump to the data, re-noise at T; 1 step of it is 1 jump)
             GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver meanflow --steps 1,2 \
-              --guidance 1.0,1.5,2.0,2.5,3.0 ;;
+              --guidance 1.0,1.5,2.0,2.5,3.0
+            GF_NUM_THREADS=1 $GF evaluate --task rl "${V[@]}" --solver meanflow_ancestral --steps 2 \
+              --guidance 1.5,2.0,2.5,3.0 --temperature "${MF_TS:-0.25,0.5,1.0}" ;;
           *)
             det=euler; [ "$m" = flow ] || [ "$m" = flow_cs ] || det=ddim
             # the stochastic path sampler at K = 5 and 10 (its T = 0.25: lower T was better at every w on every
@@ -104,12 +107,13 @@ case "${1:-}" in
     for s in ${SEEDS:-0}; do
       for m in ${METHODS:-flow v_ot ddpm_v}; do
         [ -f "$OUT/val/${m}_s$s.json" ] || continue
-        if [ "$m" = meanflow ]; then  # the one-step planner: its best w at each number of jumps (1 and 2 NFE)
+        if [ "$m" = meanflow ]; then  # the one-step planner: its best sampler, w (and T) at each number of jumps
           $GF select --val "$OUT/val/${m}_s$s" --metric normalized_return_mean --maximize --group-by steps \
-            --print steps,guidance | while read -r steps w; do
+            --print steps,solver,guidance,temperature | while read -r steps solver w temp; do
+            T=(); [ "$temp" = None ] || [ "$temp" = "" ] || [ "$temp" = - ] || T=(--temperature "$temp")
             GF_NUM_THREADS=1 $GF evaluate --task rl --ckpt "$(ckpt "$m" "$s")" --seed 0 --episodes "${EPT:-20}" \
-              --replan-every 4 --rtg 0.8 --noise-std 1.0 --solver meanflow --steps "$steps" --guidance "$w" \
-              --out "$OUT/test/${m}_s$s" --resume "${RE[@]}"
+              --replan-every 4 --rtg 0.8 --noise-std 1.0 --solver "$solver" --steps "$steps" --guidance "$w" \
+              "${T[@]}" --out "$OUT/test/${m}_s$s" --resume "${RE[@]}"
           done
           continue
         fi

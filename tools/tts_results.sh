@@ -220,19 +220,32 @@ case "${1:-wer}" in
   split)
     # where the error comes from (issue 37): the recipe's run with the duration model's and the reference durations,
     # and the same net trained as a regressor (LEVERS=regressor ablate first), both modes; validation (40
-    # utterances) then test, at the recipe's sampler (ancestral T = 0.5, w = 2, NFE 16, sway) and Euler
+    # utterances, Euler and the recipe's ancestral T = 0.5, w = 2, NFE 16, sway) then test (TEST_SOLVERS, default
+    # euler,ancestral; the regressor at REG_TEST_W, default 1,2). SPLIT_PARTS (default "flow regressor") picks the
+    # rows, e.g. one per process.
     mkdir -p results/tts/split
     for mode in ${MODES:-text-only continuation}; do
       for split in val test; do
         if [ "$split" = val ]; then SP=(--split val --num-utterances 40); PS=1; else SP=($NARG); PS=3; fi
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds $PS" || echo "")
-        $EVAL --ckpt "$RUN" "${SP[@]}" --mode $mode $P --durations predicted,reference --guidance 2 \
-          --solver euler,ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
-          --out "results/tts/split/${split}_flow_$mode"
-        if [ -d runs/tts/ablate_regressor ]; then
-          $EVAL --ckpt runs/tts/ablate_regressor "${SP[@]}" --mode $mode $P --durations predicted,reference \
-            --guidance 1,2 --solver regress --no-progress --out "results/tts/split/${split}_regressor_$mode"
-        fi
+        SOLV=$([ "$split" = val ] && echo euler,ancestral || echo "${TEST_SOLVERS:-euler,ancestral}")
+        RW=$([ "$split" = val ] && echo 1,2 || echo "${REG_TEST_W:-1,2}")
+        for part in ${SPLIT_PARTS:-flow regressor}; do
+          if [ "$part" = flow ]; then
+            $EVAL --ckpt "$RUN" "${SP[@]}" --mode $mode $P --durations predicted,reference --guidance 2 \
+              --solver "$SOLV" --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
+              --out "results/tts/split/${split}_flow_$mode"
+          elif [ "$part" = regressor ]; then
+            if [ ! -d runs/tts/ablate_regressor ]; then
+              echo "tts_results.sh split: runs/tts/ablate_regressor is missing (LEVERS=regressor ... ablate first)" >&2
+              exit 2
+            fi
+            $EVAL --ckpt runs/tts/ablate_regressor "${SP[@]}" --mode $mode $P --durations predicted,reference \
+              --guidance "$RW" --solver regress --no-progress --out "results/tts/split/${split}_regressor_$mode"
+          else
+            echo "tts_results.sh split: unknown part '$part' in SPLIT_PARTS (flow, regressor)" >&2; exit 2
+          fi
+        done
       done
     done
     ;;
@@ -247,27 +260,54 @@ case "${1:-wer}" in
     ;;
   beyond)
     # issue 36 on speech: autoguidance (the guide: RUN's step-GUIDE_STEP checkpoint, default 1000) against CFG at
-    # NFE 16, and the one-step model (configs/tts/espeak_meanflow_cpu.yaml, trained here first if missing) at 1, 2, 4
-    # jumps; w chosen on validation (40 utterances), then the test rows at the chosen w (tools/quality_nfe.py)
+    # NFE 16 (the recipe's ancestral T = 0.5), and the one-step model (configs/tts/espeak_meanflow_cpu.yaml, trained
+    # here first if missing) at 1, 2, 4 jumps. BEYOND (default "cfg auto meanflow") picks the methods. w is chosen on
+    # validation (40 utterances, w 1-3) per method by gf select, then the test rows at that w (TEST_W: a fixed list
+    # instead), and tools/quality_nfe.py tabulates the test row of each method's validation choice.
     mkdir -p results/tts/beyond
     MF=${MF_RUN:-runs/tts/espeak_meanflow_cpu}
-    [ -d "$MF/checkpoints" ] || $GF fit -c configs/tts/espeak_meanflow_cpu.yaml --trainer.default_root_dir "$MF"
+    PARTS=" ${BEYOND:-cfg auto meanflow} "
+    if [[ "$PARTS" == *" meanflow "* ]] && [ ! -d "$MF/checkpoints" ]; then
+      $GF fit -c configs/tts/espeak_meanflow_cpu.yaml --trainer.default_root_dir "$MF"
+    fi
     G=$(ls "$RUN"/checkpoints/*-step=${GUIDE_STEP:-1000}.ckpt | head -n 1)
+    ANC=(--solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress)
     for mode in ${MODES:-text-only continuation}; do
+      V="results/tts/beyond/val_$mode"
       for split in val test; do
         if [ "$split" = val ]; then SP=(--split val --num-utterances 40); PS=1; else SP=($NARG); PS=3; fi
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds $PS" || echo "")
-        WS=$([ "$split" = val ] && echo 1,1.5,2,3 || echo "${TEST_W:-1,1.5,2,3}")
-        $EVAL --ckpt "$RUN" "${SP[@]}" --mode $mode $P --guidance "$WS" --solver ancestral --temperature 0.5 \
-          --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/beyond/${split}_$mode"
-        $EVAL --ckpt "$RUN" --guide-ckpt "$G" "${SP[@]}" --mode $mode $P --guidance "$WS" --solver ancestral \
-          --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress --out "results/tts/beyond/${split}_$mode"
-        $EVAL --ckpt "$MF" "${SP[@]}" --mode $mode $P --guidance "$WS" --solver meanflow --steps 1,2,4 \
-          --no-progress --out "results/tts/beyond/${split}_$mode"
+        # the w of a method: the grid on validation, its validation choice (or TEST_W) on test
+        wof() {  # $1: the --ckpt of the method's rows, $2: its guide ("-" for none)
+          if [ "$split" = val ]; then echo 1,1.5,2,3; elif [ -n "${TEST_W:-}" ]; then echo "$TEST_W"; else
+            $GF select --val "$V" --ckpt "$1" --metric wer --minimize --group-by guide --print guide,guidance |
+              awk -v g="$2" '($1 == "-") == (g == "-") {print $2}'; fi
+        }
+        if [[ "$PARTS" == *" cfg "* ]]; then
+          $EVAL --ckpt "$RUN" "${SP[@]}" --mode $mode $P --guidance "$(wof "$RUN" -)" "${ANC[@]}" \
+            --out "results/tts/beyond/${split}_$mode"
+        fi
+        if [[ "$PARTS" == *" auto "* ]]; then
+          $EVAL --ckpt "$RUN" --guide-ckpt "$G" "${SP[@]}" --mode $mode $P --guidance "$(wof "$RUN" guide)" \
+            "${ANC[@]}" --out "results/tts/beyond/${split}_$mode"
+        fi
+        if [[ "$PARTS" == *" meanflow "* ]]; then
+          if [ "$split" = val ] || [ -n "${TEST_W:-}" ]; then
+            $EVAL --ckpt "$MF" "${SP[@]}" --mode $mode $P --guidance "$([ "$split" = val ] && echo 1,1.5,2,3 || echo "$TEST_W")" --solver meanflow \
+              --steps 1,2,4 --no-progress --out "results/tts/beyond/${split}_$mode"
+          else  # each jump count at its own validation choice
+            $GF select --val "$V" --ckpt "$MF" --metric wer --minimize --group-by steps --print steps,guidance |
+              while read -r ST MW; do
+                $EVAL --ckpt "$MF" "${SP[@]}" --mode $mode $P --guidance "$MW" --solver meanflow --steps "$ST" \
+                  --no-progress --out "results/tts/beyond/${split}_$mode"
+              done
+          fi
+        fi
       done
-      $PY tools/quality_nfe.py --val "results/tts/beyond/val_$mode.json" --rows "results/tts/beyond/test_$mode.json" \
-        --metric wer --minimize --name "$RUN=flow" --name "$MF=MeanFlow" --name "step=${GUIDE_STEP:-1000}=step-${GUIDE_STEP:-1000}" \
-        --out "results/tts/beyond/best_$mode"
+      NAMES=(--name "$RUN=flow" --name "step=${GUIDE_STEP:-1000}=step-${GUIDE_STEP:-1000}")
+      [[ "$PARTS" == *" meanflow "* ]] && NAMES+=(--name "$MF=MeanFlow")
+      $PY tools/quality_nfe.py --val "$V.json" --rows "results/tts/beyond/test_$mode.json" \
+        --metric wer --minimize "${NAMES[@]}" --out "results/tts/beyond/best_$mode"
     done
     ;;
   bench)

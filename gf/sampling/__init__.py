@@ -13,7 +13,7 @@ from gf.sampling.base import (COMMON_FIELDS, Option, Sampler, SamplerOptions, Sa
                               sampler_names, spec_field_names, unregister_sampler)
 from gf.sampling.ode import ADAPTIVE_METHODS, FIXED_STEP_SOLVERS, Known, ODESolution, odeint
 from gf.sampling.path import Denoised, sample_path
-from gf.sampling.jump import MeanFlowSampler
+from gf.sampling.jump import MeanFlowAncestral, MeanFlowSampler
 from gf.sampling.regress import RegressSampler
 from gf.sampling.spec import SampleSpec, StepBudget, check_solver, noise_fields, stages_of, steps_for_nfe
 
@@ -21,4 +21,4 @@ __all__ = ["SampleSpec", "StepBudget", "steps_for_nfe", "noise_fields", "stages_
            "SamplerOptions", "SamplingProblem", "Option", "option", "register_sampler", "unregister_sampler",
            "get_sampler", "sampler_names", "all_options", "reads", "readers", "spec_field_names", "row_value",
            "options_markdown", "COMMON_FIELDS", "Known", "ODESolution", "odeint", "FIXED_STEP_SOLVERS",
-           "ADAPTIVE_METHODS", "Denoised", "sample_path", "MeanFlowSampler", "RegressSampler"]
+           "ADAPTIVE_METHODS", "Denoised", "sample_path", "MeanFlowSampler", "MeanFlowAncestral", "RegressSampler"]

@@ -29,7 +29,8 @@ def _positive(value: float) -> float:
 
 TEMPERATURE = Option(
     float, 1.0, "scale T of the injected noise of ancestral/ddpm/sde (1: the exact sampler; < 1 sharpens; 0: the "
-                "posterior mean / the drift)", check=_non_negative, sweep=True, short="T")
+                "posterior mean / the drift); of meanflow_ancestral, in [0, 1], the share of fresh noise in each "
+                "re-noising (1: all fresh; 0: the implied noise, deterministic)", check=_non_negative, sweep=True, short="T")
 CLIP_X1 = Option(
     float, None, "clip the predicted data x1_hat to [-C, C] ('none': no clipping)", nullable=True, check=_positive,
     short="clip")
