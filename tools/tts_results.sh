@@ -28,6 +28,8 @@
 #   bash tools/tts_results.sh parts_w   # w_text x w_prompt (parts:text=W:prompt=W) of the split-dropout runs, validation
 #   bash tools/tts_results.sh split     # the error split: RUN with predicted and reference durations, the regressor
 #                                       # run (ablate_regressor), validation then test -> results/tts/split/
+#   bash tools/tts_results.sh split_table  # split's and continuation's rows as one table (tools/tts_split_table.py)
+#                                       # -> results/tts/split/table.{md,csv,json}
 #   bash tools/tts_results.sh continuation  # WER first 3 words vs the rest, the prompt-end jump, own vs another
 #                                       # utterance's prompt (test) -> results/tts/split/test_prompt_source
 #   bash tools/tts_results.sh beyond    # issue 36: autoguidance vs CFG at NFE 16, MeanFlow at 1/2/4 jumps (WER, RTF)
@@ -249,6 +251,11 @@ case "${1:-wer}" in
       done
     done
     ;;
+  split_table)
+    # the error split's table (split's and continuation's rows of RUN and the regressor) -> results/tts/split/table
+    REG=(); [ -d runs/tts/ablate_regressor ] && REG=(--regressor runs/tts/ablate_regressor)
+    $PY tools/tts_split_table.py --flow "$RUN" "${REG[@]}" --out results/tts/split/table
+    ;;
   continuation)
     # why continuation trails text-only (issue 37): WER on the first 3 words after the prompt against the rest, the
     # level jump at the prompt's end, and a prompt from another utterance of the same speaker (Voicebox's zero-shot
@@ -330,6 +337,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|continuation|beyond|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|split_table|continuation|beyond|bench|before|short|sample" >&2; exit 2
     ;;
 esac
