@@ -424,6 +424,31 @@ def test_checkpoint_keeps_the_objective(tmp_path):
     torch.testing.assert_close(back.sample(y, generator=g1), m.sample(y, generator=g2))
 
 
+@pytest.mark.parametrize("p", [0.0, 1.0])
+def test_training_logs_the_unweighted_error_beside_the_adaptive_loss(p):
+    """train/meanflow_mse is the plain mean of the per-sample errors: with adaptive_p = 0 it is the loss itself; with
+    p = 1 the loss mean(e / (e + c)) is below 1 and below the error (e >> c on an untrained net). A loss called
+    without a Trainer logs nothing."""
+    import lightning
+
+    m = _module(r_neq_t=0.5, adaptive_p=p)
+    x1, y = torch.randn(8, 2, generator=torch.Generator().manual_seed(0)), torch.randint(0, 3, (8,))
+    m.loss(x1, y, generator=torch.Generator().manual_seed(1))  # no trainer: no log, no error
+    logged = {}
+
+    class Keep(lightning.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            logged.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+
+    trainer = lightning.Trainer(max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                                enable_model_summary=False, accelerator="cpu", callbacks=[Keep()])
+    trainer.fit(m, torch.utils.data.DataLoader(torch.utils.data.TensorDataset(x1, y), batch_size=8))
+    if p == 0.0:
+        assert logged["train/meanflow_mse"] == pytest.approx(logged["train/loss"], rel=1e-6)
+    else:
+        assert logged["train/loss"] < 1.0 and logged["train/loss"] < logged["train/meanflow_mse"]
+
+
 @pytest.mark.slow
 def test_meanflow_learns_one_step_sampling_better_than_one_euler_step():
     """Data N(+-2 e1, 0.5^2 I) by class; 600 steps of MeanFlow on a two-time MLP. One Euler step of the instantaneous

@@ -44,7 +44,7 @@ import torch
 from torch import Tensor
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
-from gf.training.objective import TrainingObjective, masked_mean_per_sample
+from gf.training.objective import TrainingObjective, log_objective_metric, masked_mean_per_sample
 
 __all__ = ["MeanFlowObjective", "JVP_MODES", "time_derivative"]
 
@@ -158,6 +158,8 @@ class MeanFlowObjective(TrainingObjective):
         u, dudt = time_derivative(f, x_t, t, r, v.detach(), self.jvp, self.fd_eps)
         target = (v + _bcast(r - t, v) * dudt).detach()
         err = masked_mean_per_sample((u - target) ** 2, known, loss_mask)
+        # the unweighted error: the adaptive loss below sits near 1 whatever the fit (err >> adaptive_c)
+        log_objective_metric(module, "meanflow_mse", err.mean(), b)
         if self.adaptive_p == 0.0:
             return err.mean()
         weight = (err.detach() + self.adaptive_c) ** (-self.adaptive_p)

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["TrainingObjective", "free_coordinates", "masked_mean", "masked_mean_per_sample"]
+__all__ = ["TrainingObjective", "free_coordinates", "masked_mean", "masked_mean_per_sample", "log_objective_metric"]
 
 
 class TrainingObjective(ABC):
@@ -59,3 +59,21 @@ def masked_mean_per_sample(err: Tensor, known: Any = None, loss_mask: Tensor | N
     free = free_coordinates(err, known, loss_mask)
     dims = tuple(range(1, err.ndim))
     return (err * free).sum(dims) / free.sum(dims).clamp(min=1.0)
+
+
+def log_objective_metric(module: Any, name: str, value: Tensor, batch_size: int) -> None:
+    """Log ``{stage}/{name}`` (``train``, ``val`` or ``test``) from inside an objective's loss while a Lightning
+    ``Trainer`` runs ``module``; nothing when none does (a loss called by hand, sampling). A diagnostic beside the loss
+    the objective returns, e.g. an unweighted error where the loss is adaptively weighted."""
+    trainer = getattr(module, "_trainer", None)
+    if trainer is None:
+        return
+    if trainer.training:
+        stage = "train"
+    elif trainer.validating or trainer.sanity_checking:
+        stage = "val"
+    elif trainer.testing:
+        stage = "test"
+    else:
+        return
+    module.log(f"{stage}/{name}", value.detach(), batch_size=batch_size, sync_dist=stage != "train")
