@@ -42,6 +42,12 @@ def test_chosen_on_validation_reported_on_test():
     assert b["w"] == 2.0 and b["row"]["fid"] == 0.4 and b["selected_on"] == 0.5  # not test's best (0.9 at w 1)
     with pytest.raises(ValueError, match="no row of .* at NFE 5, w 2.0"):
         quality_nfe.best_per_nfe(val, test[:1], "fid", minimize=False)
+    # TTS: the validation rows say split val (and a 1 s prompt), the test rows split test (3 s): one method
+    val = [_row("c", "ancestral", 16, w, v, mode="continuation", split="val", prompt_seconds=1.0, seed=0)
+           for w, v in ((1.0, 0.9), (2.0, 0.5))]
+    test = [_row("c", "ancestral", 16, 2.0, 0.6, mode="continuation", split="test", prompt_seconds=3.0, seed=0)]
+    (b,) = quality_nfe.best_per_nfe(val, test, "fid", minimize=True)
+    assert b["w"] == 2.0 and b["row"]["fid"] == 0.6
 
 
 def test_planning_rows_use_nfe_per_plan_and_the_cli_writes_table_and_figure(tmp_path, capsys):

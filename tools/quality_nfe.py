@@ -54,8 +54,9 @@ def nfe_of(row: dict) -> float:
     raise ValueError(f"a row has neither 'nfe' nor 'nfe_per_plan': {sorted(row)[:12]}...")
 
 
-#: task fields that make two rows different methods (beside the checkpoint and the spec's setting)
-TASK_FIELDS = ("num_samples", "mode", "durations", "prompt_source", "replan_every", "rtg", "episodes", "env", "split")
+#: task fields that make two rows different methods (beside the checkpoint and the spec's setting); not those in
+#: which a method's validation and test rows differ (the split, the seed, the TTS prompt's seconds)
+TASK_FIELDS = ("num_samples", "mode", "durations", "prompt_source", "replan_every", "rtg", "episodes", "env")
 
 
 def method_key(row: dict) -> tuple:
