@@ -73,3 +73,15 @@ def test_main_writes_the_tables_and_refuses_an_empty_folder(tmp_path):
     assert md[2] == "| text-only | flow | predicted | euler, w 2 | 0.600 (0.250) | - | - | - | - | - |"
     assert json.loads((tmp_path / "t.json").read_text())[0]["val_wer"] == 0.6
     assert (tmp_path / "t.md").read_text().startswith("| mode | model |")
+
+
+def test_the_own_prompt_row_comes_from_the_split_when_the_prompt_table_has_only_other(tmp_path):
+    tool = _tool()
+    _write(tmp_path, "test_prompt_source", [
+        _row("continuation", "predicted", "ancestral", 2.0, 0.8, 0.25, prompt_source="other")])
+    _write(tmp_path, "test_flow_continuation", [
+        _row("continuation", "predicted", "ancestral", 2.0, 0.6, 0.30),
+        _row("continuation", "reference", "ancestral", 2.0, 0.7, 0.30),
+        _row("continuation", "predicted", "euler", 2.0, 0.9, 0.30)])
+    prompt = tool.prompt_lines(tmp_path, "A")
+    assert [(p["prompt_source"], p["test_wer"]) for p in prompt] == [("same", 0.6), ("other", 0.8)]

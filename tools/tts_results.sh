@@ -261,7 +261,9 @@ case "${1:-wer}" in
     # level jump at the prompt's end, and a prompt from another utterance of the same speaker (Voicebox's zero-shot
     # setting) beside the utterance's own; test, the recipe's sampler
     mkdir -p results/tts/split
-    $EVAL --ckpt "$RUN" $NARG --mode continuation --prompt-seconds 3 --prompt-source same,other --first-words 3 \
+    # (PROMPT_SOURCES=other: only the other utterance's prompt; split_table takes the own prompt's row from split's
+    # test_flow_continuation, the same setting)
+    $EVAL --ckpt "$RUN" $NARG --mode continuation --prompt-seconds 3 --prompt-source "${PROMPT_SOURCES:-same,other}" --first-words 3 \
       --guidance 2 --solver ancestral --temperature 0.5 --nfe 16 --time-grid sway:-1 --no-progress \
       --out results/tts/split/test_prompt_source
     ;;

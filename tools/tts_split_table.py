@@ -95,10 +95,21 @@ def split_lines(root: Path, models: dict[str, str | None]) -> list[dict]:
     return lines
 
 
+def prompt_rows(root: Path, weights: str | None) -> list[dict]:
+    """The rows of ``test_prompt_source.json``, and for each of its settings without an own-prompt (``same``) row
+    there, the row of the same setting with predicted durations from ``test_flow_continuation.json`` (the split's
+    own-prompt continuation: the same evaluation, so ``continuation`` need not run it twice)."""
+    rows = load(root / "test_prompt_source.json", weights)
+    have = {setting(r) for r in rows if (r.get("prompt_source") or "same") == "same"}
+    want = {setting(r) for r in rows} - have
+    split = [r for r in load(root / "test_flow_continuation.json", weights)
+             if (r.get("durations") or "predicted") == "predicted" and (r.get("prompt_source") or "same") == "same"]
+    return rows + [r for r in split if setting(r) in want]
+
+
 def prompt_lines(root: Path, weights: str | None) -> list[dict]:
-    path = root / "test_prompt_source.json"
     out = []
-    for r in load(path, weights):
+    for r in prompt_rows(root, weights):
         line = {"table": "prompt_source", "mode": "continuation", "model": "flow",
                 "prompt_source": r.get("prompt_source") or "same", "sampler": sampler_label(setting(r)),
                 "test_wer": _num(r.get("wer")), "test_floor": _num(r.get("floor")), "test_n": r.get("n")}
