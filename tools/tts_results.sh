@@ -9,6 +9,8 @@
 #                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
 #   bash tools/tts_results.sh tune_w    # only tune's first sweeps, the guidance weight per mode for Euler and for the
 #                                       # recipe's ancestral T = 0.5 -> results/tts/val/*_w, *_ancestral_w
+#   bash tools/tts_results.sh tune_noise  # the source's std x the ancestral temperature (NOISES, TEMPS), w = 2, on
+#                                       # validation -> results/tts/val/*_noise
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
 #                                       # on validation (gf select on tune_w's tables), and the ancestral sampler at
 #                                       # its w chosen there -> results/tts/espeak_cpu_*
@@ -105,6 +107,17 @@ case "${1:-wer}" in
       # Griffin-Lim iterations (the floor is re-scored through them)
       $EVAL --ckpt "$RUN" $VAL --mode $mode --guidance "$W" --solver euler --nfe 16 \
         --time-grid sway:-1 --vocoder griffinlim:32 --out "results/tts/val/${mode}_gl32"
+    done
+    ;;
+  tune_noise)
+    # the source's std nu (N(0, nu^2 I), Grad-TTS / Glow-TTS's temperature) x the ancestral temperature T, w = 2, NFE 16
+    # on the sway grid, validation (40 utterances; the error split found the regressor's mean mel clearer than the
+    # flow's samples) -> results/tts/val/${mode}_noise
+    for mode in ${MODES:-text-only continuation}; do
+      P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
+      $EVAL --ckpt "$RUN" --split val --num-utterances 40 --mode $mode $P --guidance 2 --solver ancestral \
+        --temperature "${TEMPS:-0,0.25,0.5}" --noise-std "${NOISES:-0.5,0.7,1}" --nfe 16 --time-grid sway:-1 \
+        --no-progress --out "results/tts/val/${mode}_noise"
     done
     ;;
   wer)
@@ -339,6 +352,6 @@ case "${1:-wer}" in
       --out results/tts/sample.wav
     ;;
   *)
-    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|split_table|continuation|beyond|bench|before|short|sample" >&2; exit 2
+    echo "usage: bash tools/tts_results.sh data|train|steps|curve|tune|tune_w|tune_noise|wer|select|ablate|ablate_wer|ablate_table|parts_w|split|split_table|continuation|beyond|bench|before|short|sample" >&2; exit 2
     ;;
 esac
