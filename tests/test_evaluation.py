@@ -19,7 +19,8 @@ READS = {**{m: _GRID for m in ("euler", "midpoint", "heun", "rk4")},
          "ancestral": ("temperature", "clip_x1", "time_grid"), "ddpm": ("temperature", "clip_x1", "time_grid"),
          "ddim": ("clip_x1", "ddim_eps", "time_grid"),
          "sde": ("temperature", "clip_x1", "ddim_eps", "sde_diffusion", "sde_norm", "sde_last_step", "time_grid"),
-         "meanflow": _GRID, "jump": _GRID, "regress": ()}
+         "meanflow": _GRID, "jump": _GRID, "meanflow_ancestral": ("temperature", "time_grid"),
+         "jump_ancestral": ("temperature", "time_grid"), "regress": ()}
 SOLVERS = tuple(READS)
 
 
