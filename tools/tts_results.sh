@@ -9,7 +9,7 @@
 #                                       # and NFE, samplers, guidance interval, Griffin-Lim iterations
 #   bash tools/tts_results.sh tune_w    # only tune's first sweeps, the guidance weight per mode for Euler and for the
 #                                       # recipe's ancestral T = 0.5 -> results/tts/val/*_w, *_ancestral_w
-#   bash tools/tts_results.sh tune_noise  # the source's std x the ancestral temperature (NOISES, TEMPS), w = 2, on
+#   bash tools/tts_results.sh tune_noise  # the source's std for Euler (NOISES), the ancestral T (TEMPS), w = 2, on
 #                                       # validation -> results/tts/val/*_noise
 #   bash tools/tts_results.sh wer       # the test set (120 utterances of held-out speakers): unguided, at the w chosen
 #                                       # on validation (gf select on tune_w's tables), and the ancestral sampler at
@@ -110,14 +110,17 @@ case "${1:-wer}" in
     done
     ;;
   tune_noise)
-    # the source's std nu (N(0, nu^2 I), Grad-TTS / Glow-TTS's temperature) x the ancestral temperature T, w = 2, NFE 16
-    # on the sway grid, validation (40 utterances; the error split found the regressor's mean mel clearer than the
-    # flow's samples) -> results/tts/val/${mode}_noise
+    # the source's std nu (N(0, nu^2 I), Grad-TTS / Glow-TTS's temperature) for the ODE (Euler; NOISES, default
+    # 0.5,0.7,1) and the ancestral temperature T (TEMPS, default 0.25,0.5: the ancestral step from t = 0 reads the
+    # starting noise only through x1_hat, so nu does little there), w = 2, NFE 16 on the sway grid, validation (40
+    # utterances; the error split found the regressor's mean mel clearer than the flow's samples)
+    # -> results/tts/val/${mode}_noise
     for mode in ${MODES:-text-only continuation}; do
       P=$([ "$mode" = continuation ] && echo "--prompt-seconds 1" || echo "")
-      $EVAL --ckpt "$RUN" --split val --num-utterances 40 --mode $mode $P --guidance 2 --solver ancestral \
-        --temperature "${TEMPS:-0,0.25,0.5}" --noise-std "${NOISES:-0.5,0.7,1}" --nfe 16 --time-grid sway:-1 \
-        --no-progress --out "results/tts/val/${mode}_noise"
+      V=(--ckpt "$RUN" --split val --num-utterances 40 --mode $mode $P --guidance 2 --nfe 16 --time-grid sway:-1 \
+         --no-progress --out "results/tts/val/${mode}_noise")
+      $EVAL "${V[@]}" --solver euler --noise-std "${NOISES:-0.5,0.7,1}"
+      $EVAL "${V[@]}" --solver ancestral --temperature "${TEMPS:-0.25,0.5}"
     done
     ;;
   wer)
