@@ -46,7 +46,10 @@ def load(path: Path, weights: str | None) -> list[dict]:
 
 def setting(row: dict) -> tuple:
     """What tells two lines apart: durations, solver, temperature (stochastic solvers only), guidance."""
-    temp = row.get("temperature") if row.get("solver") in ("ancestral", "ddpm", "sde", "meanflow_ancestral") else None
+    from gf.sampling import reads, sampler_names
+
+    solver = row.get("solver")
+    temp = row.get("temperature") if solver in sampler_names() and "temperature" in reads(solver) else None
     return (row.get("durations") or "predicted", row.get("solver"), temp, row.get("guidance"))
 
 
