@@ -130,7 +130,7 @@ class MeanFlowAncestral(JumpSampler):
     def jump(self, problem, known, x, t, s, last):
         one = torch.ones((), dtype=x.dtype, device=x.device)
         x1_hat = x + (1 - t) * self.average_velocity(problem, known, x, t, one)
-        if last or bool(s >= 1):
+        if last:  # the grid ends at t = 1
             return x1_hat
         temperature = float(self.options.temperature)
         ct, cs = problem.scheduler(t), problem.scheduler(s)
