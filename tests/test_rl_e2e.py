@@ -137,7 +137,11 @@ def test_evaluate_errors(data, tmp_path):
     gf("fit", "-c", tiny_config("flow", data, str(run), tmp_path), "--trainer.max_steps", 2, cwd=tmp_path)
     proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--solver", "euler", "--temperature", "0.5", "--episodes", 1,
               cwd=tmp_path, check=False)
-    assert proc.returncode != 0 and "--temperature is read by the ancestral, sde sampler(s)" in proc.stderr
+    from gf.sampling import readers
+
+    expected = f"--temperature is read by the {', '.join(readers('temperature'))} sampler(s), not by --solver euler"
+    assert "ancestral" in readers("temperature") and "euler" not in readers("temperature")
+    assert proc.returncode != 0 and expected in proc.stderr
     proc = gf("evaluate", "--task", "rl", "--ckpt", run, "--env", "NoSuchEnv-v0", "--episodes", 1, cwd=tmp_path,
               check=False)
     assert proc.returncode != 0 and "NoSuchEnv-v0" in proc.stderr
