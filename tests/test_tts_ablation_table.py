@@ -30,7 +30,9 @@ def _lever(folder: Path, lever: str, offset: float, ancestral_continuation: bool
     }
     for name, rows in tables.items():
         (folder / f"{name}.json").write_text(json.dumps(rows))
-    (folder / f"curve_{lever}.json").write_text(json.dumps([{"step": 1000, "val_wer": 1.1 + offset}]))
+    (folder / f"curve_{lever}.json").write_text(json.dumps([{"step": 1000, "val_wer": 1.1 + offset},
+                                                            {"step": 2500, "val_wer": 1.0 + offset,
+                                                             "train_wall_min": 84.4 + 10 * offset}]))
 
 
 def test_table_has_one_row_per_lever_with_every_solver(tmp_path, capsys):
@@ -41,9 +43,11 @@ def test_table_has_one_row_per_lever_with_every_solver(tmp_path, capsys):
                       str(tmp_path / "table")]) == 0
     md = capsys.readouterr().out.splitlines()
     assert "(floor 0.200)" in md[0] and "(floor 0.300)" in md[0]
+    # best / floor: text-only 0.5 / 0.2, continuation 0.8 / 0.3 (no_join: ancestral absent there, so Euler 1.0)
     assert md[2] == ("| reference | 1.100 | 1.000 | 1.200 | 0.700 / 0.500 | 0.900 / 0.800 | "
-                     "0.940 / 0.780; 0.900 / 0.720 |")
+                     "0.940 / 0.780; 0.900 / 0.720 | 2.50 / 2.67 | 2,500 steps, 84 min |")
     assert md[3].startswith("| no_join | 1.200 | 1.100 | 1.300 | 0.800 / 0.600 | 1.000 / - |")
+    assert md[3].endswith("| 3.00 / 3.33 | 2,500 steps, 85 min |")
     rows = json.loads((tmp_path / "table.json").read_text())
     assert [r["lever"] for r in rows] == ["reference", "no_join"]
     assert rows[0]["test_continuation_ancestral"] == pytest.approx(0.8)

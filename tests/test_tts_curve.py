@@ -15,11 +15,11 @@ def _tool():
     return load_tool("tts_curve")
 
 
-def _events(folder: Path, scalars: dict) -> None:
+def _events(folder: Path, scalars: dict, walls: dict | None = None) -> None:
     w = SummaryWriter(str(folder))
     for tag, points in scalars.items():
         for step, value in points:
-            w.add_scalar(tag, value, step)
+            w.add_scalar(tag, value, step, walltime=(walls or {}).get((tag, step)))
     w.close()
 
 
@@ -48,3 +48,22 @@ def test_curve_errors_name_the_run(tmp_path):
     _events(tmp_path / "logs" / "version_0", {"train/loss": [(1, 1.0)]})
     with pytest.raises(SystemExit, match="no val/wer"):
         _tool().main(["--run", str(tmp_path), "--out", str(tmp_path / "c")])
+
+
+def test_train_minutes_add_up_over_versions_without_the_gap(tmp_path):
+    run = tmp_path / "run"
+    t0 = 1_800_000_000.0
+    _events(run / "logs" / "version_0", {"val/wer": [(100, 1.3)], "train/loss": [(50, 1.0), (100, 0.9)]},
+            {("train/loss", 50): t0, ("train/loss", 100): t0 + 600})
+    # resumed an hour later: 300 s more for steps 100 -> 200
+    _events(run / "logs" / "version_1", {"val/wer": [(200, 1.1)], "train/loss": [(150, 0.8), (200, 0.7)]},
+            {("train/loss", 150): t0 + 4200, ("train/loss", 200): t0 + 4500})
+    tool = _tool()
+    wall = tool.train_wall_minutes(run)
+    assert [s for s, _ in wall] == [50, 100, 150, 200]
+    assert [round(m, 6) for _, m in wall] == [0.0, 10.0, 10.0, 15.0]
+    assert tool.wall_at(wall, 120) == pytest.approx(10.0) and tool.wall_at(wall, 10) is None
+    out = tmp_path / "curve"
+    tool.main(["--run", str(run), "--out", str(out)])
+    got = json.loads(out.with_suffix(".json").read_text())
+    assert [(r["step"], r["train_wall_min"]) for r in got] == [(100, pytest.approx(10.0)), (200, pytest.approx(15.0))]

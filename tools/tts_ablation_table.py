@@ -1,9 +1,11 @@
 """The table of the TTS training levers (results/README.md "Training levers one at a time"), from the result tables
 that ``bash tools/tts_results.sh ablate_wer`` writes and the learning curves of ``tools/tts_curve.py``.
 
-For each lever: ``val/wer`` of the WER callback at ``--callback-step`` (``curve_<lever>.json``), the validation WERs
+For each lever: ``val/wer`` of the WER callback at ``--callback-step`` and the training's steps and wall minutes
+(``curve_<lever>.json``; wall time is comparable between runs trained side by side on the same machine), the validation WERs
 (``val_<lever>_<mode>.json``, Euler) and the test WERs (``test_<lever>_<mode>.json``, one column per solver) with
-their floors, and the continuation's speaker similarity (own prompt / other voice) per solver. Writes
+their floors, the best test WER over the solvers divided by its floor, and the continuation's speaker similarity
+(own prompt / other voice) per solver. Writes
 ``{out}.csv`` / ``{out}.json`` (one row per lever) and prints the Markdown table.
 
     python tools/tts_ablation_table.py --levers reference min_frames no_join mask_70 --out results/tts/ablation/table
@@ -47,8 +49,11 @@ def lever_row(folder: Path, lever: str, callback_step: int) -> dict:
     row: dict = {"lever": lever}
     curve = folder / f"curve_{lever}.json"
     if curve.is_file():
-        hits = [c for c in json.loads(curve.read_text()) if c.get("step") == callback_step]
+        points = json.loads(curve.read_text())
+        hits = [c for c in points if c.get("step") == callback_step]
         row["callback_wer"] = hits[0]["val_wer"] if hits else None
+        last = max(points, key=lambda c: c["step"]) if points else {}
+        row["train_steps"], row["train_wall_min"] = last.get("step"), last.get("train_wall_min")
     for split in ("val", "test"):
         for mode in MODES:
             path = folder / f"{split}_{lever}_{mode}.json"
@@ -71,6 +76,21 @@ def fmt(x, digits: int = 3) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
+def best_over_floor(row: dict, split: str, mode: str) -> float | None:
+    """The lowest WER of ``split``/``mode`` over the solvers, divided by its floor (``None`` if either is missing)."""
+    wers = [row[f"{split}_{mode}_{s}"] for s in SOLVERS if row.get(f"{split}_{mode}_{s}") is not None]
+    floor = row.get(f"{split}_{mode}_floor")
+    return min(wers) / floor if wers and floor else None
+
+
+def training(row: dict) -> str:
+    """``"2,500 steps, 84 min"`` from the learning curve's last point (``-`` where the curve has no wall time)."""
+    steps, minutes = row.get("train_steps"), row.get("train_wall_min")
+    if steps is None:
+        return "-"
+    return f"{steps:,} steps, {minutes:.0f} min" if minutes is not None else f"{steps:,} steps"
+
+
 def markdown(rows: list[dict], callback_step: int) -> str:
     def floor(key: str) -> str:
         vals = {fmt(r.get(key)) for r in rows if r.get(key) is not None}
@@ -81,7 +101,8 @@ def markdown(rows: list[dict], callback_step: int) -> str:
             f"val continuation, Euler (floor {floor('val_continuation_floor')})",
             f"test text-only, Euler / ancestral T = 0.5 (floor {floor('test_text-only_floor')})",
             f"test continuation, Euler / ancestral T = 0.5 (floor {floor('test_continuation_floor')})",
-            "test similarity own / other, Euler; ancestral"]
+            "test similarity own / other, Euler; ancestral",
+            "test best / floor, text-only / continuation", "training (curve's last step, wall time)"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for r in rows:
         sims = []
@@ -91,7 +112,8 @@ def markdown(rows: list[dict], callback_step: int) -> str:
         cells = [r["lever"], fmt(r.get("callback_wer")), fmt(r.get("val_text-only_euler")),
                  fmt(r.get("val_continuation_euler")),
                  " / ".join(fmt(r.get(f"test_text-only_{s}")) for s in SOLVERS),
-                 " / ".join(fmt(r.get(f"test_continuation_{s}")) for s in SOLVERS), "; ".join(sims)]
+                 " / ".join(fmt(r.get(f"test_continuation_{s}")) for s in SOLVERS), "; ".join(sims),
+                 " / ".join(fmt(best_over_floor(r, "test", m), 2) for m in MODES), training(r)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

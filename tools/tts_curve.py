@@ -1,7 +1,8 @@
 """The TTS learning curve: ``val/wer`` (``tasks.tts.callbacks.WERCallback``) and the losses against the step.
 
 Reads the TensorBoard event files of a ``gf fit`` run (``RUN/logs/version_*``), writes ``{out}.csv``/``.json`` (one
-row per logged step of ``val/wer``, with the floor and the nearest validation losses) and ``{out}.png``.
+row per logged step of ``val/wer``, with the floor, the nearest losses and ``train_wall_min``, the minutes of
+training up to that step (:func:`train_wall_minutes`)) and ``{out}.png``.
 ``--eval-rows`` adds ``gf evaluate --task tts`` tables of the run's checkpoints (each row's ``step`` and ``wer``) as a
 second curve, e.g. more validation utterances at every saved step.
 
@@ -40,6 +41,33 @@ def read_scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
     return {t: sorted(d.items()) for t, d in out.items()}
 
 
+def train_wall_minutes(run: Path) -> list[tuple[int, float]]:
+    """``[(step, minutes of training up to that step), ...]`` from the wall times of the ``train/loss`` events.
+
+    Each version folder (a fit, or a resumed fit) counts from its own first ``train/loss`` event, and the versions add
+    up, so the time between a fit and its resumption is not counted (nor the few steps before a fit's first log)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out: list[tuple[int, float]] = []
+    done = 0.0
+    for v in sorted((run / "logs").glob("version_*"), key=lambda p: int(p.name.split("_")[-1])):
+        acc = EventAccumulator(str(v), size_guidance={"scalars": 0})
+        acc.Reload()
+        if "train/loss" not in acc.Tags().get("scalars", []):
+            continue
+        events = sorted(acc.Scalars("train/loss"), key=lambda e: e.step)
+        first = events[0].wall_time
+        out += [(int(e.step), done + (e.wall_time - first) / 60.0) for e in events]
+        done += (events[-1].wall_time - first) / 60.0
+    return out
+
+
+def wall_at(wall: list[tuple[int, float]], step: int) -> float | None:
+    """The training minutes at the last ``train/loss`` log at or before ``step`` (``None`` before the first)."""
+    before = [m for s, m in wall if s <= step]
+    return before[-1] if before else None
+
+
 def nearest(series: list[tuple[int, float]], step: int) -> float | None:
     return min(series, key=lambda sv: abs(sv[0] - step))[1] if series else None
 
@@ -56,8 +84,10 @@ def main(argv=None) -> None:
     if not s["val/wer"]:
         raise SystemExit(f"{args.run}: no val/wer scalars (the run needs tasks.tts.callbacks.WERCallback)")
     floor = s["val/wer_floor"][0][1] if s["val/wer_floor"] else None
+    wall = train_wall_minutes(Path(args.run))
     rows = [{"source": "WERCallback", "step": step, "val_wer": wer, "val_wer_floor": floor,
-             "val_loss": nearest(s["val/loss"], step), "train_loss": nearest(s["train/loss"], step)}
+             "val_loss": nearest(s["val/loss"], step), "train_loss": nearest(s["train/loss"], step),
+             "train_wall_min": wall_at(wall, step)}
             for step, wer in s["val/wer"]]
     evals = []
     for path in args.eval_rows:
@@ -70,7 +100,8 @@ def main(argv=None) -> None:
                           "train_loss": nearest(s["train/loss"], int(r["step"]))})
     evals.sort(key=lambda r: r["step"])
     write_table(rows + evals, args.out)
-    print(format_table(rows + evals, ["source", "step", "val_wer", "val_wer_floor", "val_loss", "train_loss"]))
+    print(format_table(rows + evals, ["source", "step", "val_wer", "val_wer_floor", "val_loss", "train_loss",
+                                      "train_wall_min"]))
 
     import matplotlib
 

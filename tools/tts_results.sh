@@ -27,6 +27,9 @@
 #     bash tools/tts_results.sh ablate  # issue 37's conditioning levers (text_encoder
 #                                       # phone_position prior prior_source split_dropout conditioning) and the regressor
 #                                       # (configs/tts/espeak_regressor_cpu.yaml); then ablate_wer / ablate_table as above
+#   LEVERS="recipe prior_source prior ..." TABLE=conditioning bash tools/tts_results.sh ablate_wer / ablate_table
+#                                       # the conditioning levers against the recipe's own run ($RUN, lever "recipe")
+#                                       # -> results/tts/ablation/conditioning.*
 #   bash tools/tts_results.sh parts_w   # w_text x w_prompt (parts:text=W:prompt=W) of the split-dropout runs, validation
 #   bash tools/tts_results.sh split     # the error split: RUN with predicted and reference durations, the regressor
 #                                       # run (ablate_regressor), validation then test -> results/tts/split/
@@ -61,6 +64,9 @@ pick() { $GF select --val "results/tts/val/$1" --ckpt "$RUN" --metric wer --mini
 unique() { echo "$1" | tr , '\n' | awk '!seen[$0]++' | paste -sd, -; }  # 1,2,2 -> 1,2
 ALL_LEVERS="reference min_frames no_join mask_70 uniform_time constant_lr wide deep"  # the levers results/README.md reports
 COND_LEVERS="text_encoder phone_position prior prior_source split_dropout conditioning"  # issue 37's, then regressor
+# where a lever's run lives: "recipe" is $RUN itself (the `train` stage, configs/tts/espeak_cpu.yaml), the reference of
+# the conditioning levers (trained at the same steps, precision and machine); every other lever runs/tts/ablate_<lever>
+lever_dir() { if [ "$1" = recipe ]; then echo "$RUN"; else echo "runs/tts/ablate_$1"; fi; }
 case "${1:-wer}" in
   data)
     $PY tools/make_tts_corpus.py --out data/tts/espeak --seed 0
@@ -175,6 +181,7 @@ case "${1:-wer}" in
                             --model.init_args.p_drop_text 0.1 --model.init_args.p_drop_prompt 0.1) ;;
         # the same net, conditioning and steps trained as a regressor (the error split's "conditioning alone")
         regressor) ARGS=(); CFG=configs/tts/espeak_regressor_cpu.yaml ;;
+        recipe) echo "tts_results.sh ablate: lever 'recipe' is \$RUN ($RUN), trained by the train stage" >&2; return 2 ;;
         *) echo "tts_results.sh ablate: unknown lever '$1' (reference, min_frames, no_join, mask_70, uniform_time," \
              "constant_lr, wide, deep, $COND_LEVERS, regressor)" >&2; return 2 ;;
       esac
@@ -207,21 +214,21 @@ case "${1:-wer}" in
           VS=(--guidance 2 --solver euler --nfe 16 --time-grid sway:-1)
           TS=(--guidance 2 --solver "$S" $T --nfe 16 --time-grid sway:-1)
         fi
-        $EVAL --ckpt "runs/tts/ablate_$lever" --split val --num-utterances 40 --mode $mode $P "${VS[@]}" \
+        $EVAL --ckpt "$(lever_dir "$lever")" --split val --num-utterances 40 --mode $mode $P "${VS[@]}" \
           --no-progress --out "results/tts/ablation/val_${lever}_$mode"
         P=$([ "$mode" = continuation ] && echo "--prompt-seconds 3" || echo "")
-        $EVAL --ckpt "runs/tts/ablate_$lever" $NARG --mode $mode $P "${TS[@]}" --no-progress \
+        $EVAL --ckpt "$(lever_dir "$lever")" $NARG --mode $mode $P "${TS[@]}" --no-progress \
           --out "results/tts/ablation/test_${lever}_$mode"
       done
     done
     ;;
   ablate_table)
     for lever in ${LEVERS:-$ALL_LEVERS}; do
-      if [ -d "runs/tts/ablate_$lever/logs" ]; then
-        $PY tools/tts_curve.py --run "runs/tts/ablate_$lever" --out "results/tts/ablation/curve_$lever"
+      if [ -d "$(lever_dir "$lever")/logs" ]; then
+        $PY tools/tts_curve.py --run "$(lever_dir "$lever")" --out "results/tts/ablation/curve_$lever"
       fi
     done
-    $PY tools/tts_ablation_table.py --levers ${LEVERS:-$ALL_LEVERS} --out results/tts/ablation/table
+    $PY tools/tts_ablation_table.py --levers ${LEVERS:-$ALL_LEVERS} --out "results/tts/ablation/${TABLE:-table}"
     ;;
   parts_w)
     # separate guidance for text and prompt (runs trained with p_drop_text / p_drop_prompt: LEVERS, default
