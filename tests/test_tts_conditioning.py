@@ -550,6 +550,7 @@ def test_prior_source_round_trip(solver, source):
         torch.testing.assert_close(out.mels[b][tp:], want[tp:], atol=1e-5, rtol=0)
         if tp:
             assert torch.equal(out.mels[b][:tp], prompt.mel)
+        assert not out.mels[b].requires_grad  # data, readable with .numpy() (gf evaluate's mel panels)
     assert out.nfe == 4
 
 

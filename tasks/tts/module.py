@@ -478,8 +478,9 @@ class TTSFlowModule(GuidedFlowModule):
             seed = int(torch.randint(0, 2**62, (1,), generator=generator))  # by the caller's generator
             gen = torch.Generator(device=x0.device).manual_seed(seed)
         x = self.sample(cond=cond, spec=spec, x0=x0, generator=gen)
-        if self.prior_source:  # the flow sampled the residual z = x1 - mu
-            x = x + self.net.prior_mel(cond).to(x.dtype)
+        if self.prior_source:  # the flow sampled the residual z = x1 - mu (mu without autograd: synthesis returns data)
+            with torch.no_grad():
+                x = x + self.net.prior_mel(cond).to(x.dtype)
         mels = []
         for b in range(B):
             m = x[b, :lengths[b]].clone()
