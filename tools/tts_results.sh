@@ -190,7 +190,11 @@ case "${1:-wer}" in
     for lever in ${LEVERS:-$ALL_LEVERS}; do
       lever_args "$lever"
       # one after the other on both threads, or with SIDE=1 side by side on one thread each, so that both see the
-      # same machine (here: 0.33-0.39 steps/s each side by side, 0.59 alone on a slow day, 1.0-1.1 on a good one)
+      # same machine (here: 0.33-0.39 steps/s each side by side, 0.59 alone on a slow day, 1.0-1.1 on a good one).
+      # Every lever runs all STEPS: the recipe's max_time (90 min) is a safety stop that would end a run slowed by
+      # another job early, at a step with no checkpoint (two lever runs stopped at steps 2,086 and 2,117 that way);
+      # the wall time each took is in the lever table instead
+      ARGS+=(--trainer.max_time null)
       if [ -n "${SIDE:-}" ]; then
         GF_NUM_THREADS=1 $GF fit -c "$CFG" --trainer.max_steps "${STEPS:-2500}" \
           --trainer.default_root_dir "runs/tts/ablate_$lever" "${ARGS[@]}" > "runs/tts/ablate_$lever.log" 2>&1 &
