@@ -29,7 +29,7 @@
 #                                       # (configs/tts/espeak_regressor_cpu.yaml); then ablate_wer / ablate_table as above
 #   LEVERS="recipe prior_source prior ..." TABLE=conditioning bash tools/tts_results.sh ablate_wer / ablate_table
 #                                       # the conditioning levers against the recipe's own run ($RUN, lever "recipe")
-#                                       # -> results/tts/ablation/conditioning.*
+#                                       # -> results/tts/ablation/conditioning.{md,csv,json}
 #   bash tools/tts_results.sh parts_w   # w_text x w_prompt (parts:text=W:prompt=W) of the split-dropout runs, validation
 #   bash tools/tts_results.sh split     # the error split: RUN with predicted and reference durations, the regressor
 #                                       # run (ablate_regressor), validation then test -> results/tts/split/
@@ -232,7 +232,8 @@ case "${1:-wer}" in
         $PY tools/tts_curve.py --run "$(lever_dir "$lever")" --out "results/tts/ablation/curve_$lever"
       fi
     done
-    $PY tools/tts_ablation_table.py --levers ${LEVERS:-$ALL_LEVERS} --out "results/tts/ablation/${TABLE:-table}"
+    $PY tools/tts_ablation_table.py --levers ${LEVERS:-$ALL_LEVERS} --out "results/tts/ablation/${TABLE:-table}" \
+      | tee "results/tts/ablation/${TABLE:-table}.md"
     ;;
   parts_w)
     # separate guidance for text and prompt (runs trained with p_drop_text / p_drop_prompt: LEVERS, default
