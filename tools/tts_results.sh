@@ -195,6 +195,8 @@ case "${1:-wer}" in
       # another job early, at a step with no checkpoint (two lever runs stopped at steps 2,086 and 2,117 that way);
       # the wall time each took is in the lever table instead
       ARGS+=(--trainer.max_time null)
+      # a run cut off before STEPS resumes from its last.ckpt (its learning curve's wall time leaves out the gap)
+      [ -f "runs/tts/ablate_$lever/checkpoints/last.ckpt" ] && ARGS+=(--ckpt_path last)
       if [ -n "${SIDE:-}" ]; then
         GF_NUM_THREADS=1 $GF fit -c "$CFG" --trainer.max_steps "${STEPS:-2500}" \
           --trainer.default_root_dir "runs/tts/ablate_$lever" "${ARGS[@]}" > "runs/tts/ablate_$lever.log" 2>&1 &
