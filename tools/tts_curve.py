@@ -22,17 +22,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 TAGS = ("val/wer", "val/wer_floor", "val/loss", "val/duration_loss", "train/loss")
 
 
-def read_scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
-    """``{tag: [(step, value), ...]}`` of every version folder under ``run/logs`` (later versions win a step)."""
+def load_versions(run: Path) -> list:
+    """The loaded TensorBoard event accumulators of ``run/logs/version_*``, oldest first."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     versions = sorted((run / "logs").glob("version_*"), key=lambda p: int(p.name.split("_")[-1]))
     if not versions:
         raise FileNotFoundError(f"{run}/logs: no version_* folders of TensorBoard events (is {run} a gf fit run?)")
-    out: dict[str, dict[int, float]] = {t: {} for t in TAGS}
-    for v in versions:
-        acc = EventAccumulator(str(v), size_guidance={"scalars": 0})
+    accs = [EventAccumulator(str(v), size_guidance={"scalars": 0}) for v in versions]
+    for acc in accs:
         acc.Reload()
+    return accs
+
+
+def read_scalars(run: Path, versions: list | None = None) -> dict[str, list[tuple[int, float]]]:
+    """``{tag: [(step, value), ...]}`` of every version folder under ``run/logs`` (later versions win a step);
+    ``versions``: :func:`load_versions` of ``run``, when the caller has them already."""
+    out: dict[str, dict[int, float]] = {t: {} for t in TAGS}
+    for acc in versions if versions is not None else load_versions(run):
         have = set(acc.Tags().get("scalars", []))
         for tag in TAGS:
             if tag in have:
@@ -41,18 +48,15 @@ def read_scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
     return {t: sorted(d.items()) for t, d in out.items()}
 
 
-def train_wall_minutes(run: Path) -> list[tuple[int, float]]:
+def train_wall_minutes(run: Path, versions: list | None = None) -> list[tuple[int, float]]:
     """``[(step, minutes of training up to that step), ...]`` from the wall times of the ``train/loss`` events.
 
     Each version folder (a fit, or a resumed fit) counts from its own first ``train/loss`` event, and the versions add
-    up, so the time between a fit and its resumption is not counted (nor the few steps before a fit's first log)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
+    up, so the time between a fit and its resumption is not counted (nor the few steps before a fit's first log).
+    ``versions``: :func:`load_versions` of ``run``, when the caller has them already."""
     out: list[tuple[int, float]] = []
     done = 0.0
-    for v in sorted((run / "logs").glob("version_*"), key=lambda p: int(p.name.split("_")[-1])):
-        acc = EventAccumulator(str(v), size_guidance={"scalars": 0})
-        acc.Reload()
+    for acc in versions if versions is not None else load_versions(run):
         if "train/loss" not in acc.Tags().get("scalars", []):
             continue
         events = sorted(acc.Scalars("train/loss"), key=lambda e: e.step)
@@ -80,11 +84,12 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     from gf.evaluation.table import format_table, write_table
 
-    s = read_scalars(Path(args.run))
+    versions = load_versions(Path(args.run))  # each event folder read once, for the values and the wall times
+    s = read_scalars(Path(args.run), versions)
     if not s["val/wer"]:
         raise SystemExit(f"{args.run}: no val/wer scalars (the run needs tasks.tts.callbacks.WERCallback)")
     floor = s["val/wer_floor"][0][1] if s["val/wer_floor"] else None
-    wall = train_wall_minutes(Path(args.run))
+    wall = train_wall_minutes(Path(args.run), versions)
     rows = [{"source": "WERCallback", "step": step, "val_wer": wer, "val_wer_floor": floor,
              "val_loss": nearest(s["val/loss"], step), "train_loss": nearest(s["train/loss"], step),
              "train_wall_min": wall_at(wall, step)}

@@ -426,6 +426,7 @@ class TTSFlowModule(GuidedFlowModule):
                              "the residual x1 - mu, not the mel: sample this model without --clip-x1")
         return spec
 
+    @torch.no_grad()  # synthesis returns data: no autograd on mu, the prompt or the durations
     def synthesize(self, phone_ids: list[list[int]], prompts: Sequence[Prompt | None] | None = None,
                    guidance=None, steps: int | None = None, solver: str | None = None,
                    generator: torch.Generator | None = None, durations: list[list[int]] | None = None,
@@ -478,9 +479,8 @@ class TTSFlowModule(GuidedFlowModule):
             seed = int(torch.randint(0, 2**62, (1,), generator=generator))  # by the caller's generator
             gen = torch.Generator(device=x0.device).manual_seed(seed)
         x = self.sample(cond=cond, spec=spec, x0=x0, generator=gen)
-        if self.prior_source:  # the flow sampled the residual z = x1 - mu (mu without autograd: synthesis returns data)
-            with torch.no_grad():
-                x = x + self.net.prior_mel(cond).to(x.dtype)
+        if self.prior_source:  # the flow sampled the residual z = x1 - mu
+            x = x + self.net.prior_mel(cond).to(x.dtype)
         mels = []
         for b in range(B):
             m = x[b, :lengths[b]].clone()
